@@ -1,0 +1,171 @@
+"""The ``crystalbox`` command: the one module that wires the services together.
+
+Sub-commands
+------------
+``evaluate CONFIG LAW ...``
+    Score control laws on a problem with the reference evaluator and print a table
+    (or ``--json``). ``0`` is the uncontrolled system; put ``--`` before laws that begin
+    with ``-``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from collections.abc import Sequence
+
+from . import __version__
+from .config import load_config
+from .errors import CrystalboxError, ExpressionError
+from .evaluation import Evaluation, evaluate, uncontrolled_amplitudes, with_measure
+from .expression import parse_infix
+from .frequency import FrequencyMeasure
+from .problem import CostKind, Problem
+
+
+def _constant_assignment(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        number = float(value)
+    except ValueError:
+        number = math.nan
+    if not sep or not name.strip() or not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE with a finite number, got {text!r}")
+    return name.strip(), number
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="crystalbox", description="Explainable machine-learning control: find control laws, prove them robust."
+    )
+    parser.add_argument("--version", action="version", version=f"crystalbox {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    ev = commands.add_parser(
+        "evaluate",
+        help="score control laws with the reference evaluator",
+        description="Score control laws on a problem with the reference evaluator. "
+        "The law 0 is the uncontrolled system; write '--' before laws that begin with '-'.",
+    )
+    ev.add_argument("config", help="problem configuration (TOML), e.g. examples/sync.toml")
+    ev.add_argument("laws", nargs="+", metavar="LAW", help="formula, e.g. '-xdot0' or 'cos(xdot1)'")
+    ev.add_argument("--measure", choices=[m.value for m in FrequencyMeasure], help="override measure.kind")
+    ev.add_argument(
+        "--const", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE",
+        help="value of a constant (default 1.0, the paper's initial guess); repeatable",
+    )
+    ev.add_argument("--json", action="store_true", help="print one JSON array instead of a table")
+    ev.set_defaults(handler=_evaluate_command)
+    return parser
+
+
+def _finite_or_none(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def evaluation_record(formula: str, evaluation: Evaluation, elapsed_ms: float) -> dict:
+    """The JSON object ``crystalbox evaluate --json`` prints for one law."""
+    return {
+        "law": formula,
+        "length": evaluation.law.length,
+        "omega": [_finite_or_none(w) for w in evaluation.omega],
+        "amplitude": [_finite_or_none(a) for a in evaluation.amplitude],
+        "costs": list(evaluation.costs),
+        "flags": list(evaluation.flags),
+        "penalty": evaluation.penalty,
+        "elapsed_ms": elapsed_ms,
+    }
+
+
+class _Table:
+    """Rows printed as they are computed, in fixed-width columns."""
+
+    def __init__(self, problem: Problem, law_width: int) -> None:
+        size = problem.network.size
+        cost_names = ["Γ1" if kind is not CostKind.LENGTH else "length" for kind in problem.objectives.costs]
+        self.law_width = max(law_width, 3)
+        self.columns = (
+            [("law", self.law_width)]
+            + [(f"Ω{j}", 9) for j in range(size)]
+            + [(name, 9 if name == "Γ1" else 6) for name in cost_names]
+            + [(f"amp{j}", 9) for j in range(size)]
+        )
+
+    def header(self) -> str:
+        cells = [name.ljust(width) if i == 0 else name.rjust(width) for i, (name, width) in enumerate(self.columns)]
+        line = "  ".join(cells) + "  flags / penalty"
+        return f"{line}\n{'-' * len(line)}"
+
+    def row(self, formula: str, evaluation: Evaluation) -> str:
+        values = [formula.ljust(self.law_width)]
+        numbers = list(evaluation.omega) + list(evaluation.costs) + list(evaluation.amplitude)
+        for (name, width), value in zip(self.columns[1:], numbers, strict=True):
+            if name == "length":
+                values.append(f"{int(value)}".rjust(width))
+            elif math.isnan(value):
+                values.append("-".rjust(width))
+            else:
+                values.append(f"{value:.4g}".rjust(width) if name.startswith("amp") else f"{value:.6f}".rjust(width))
+        notes = list(evaluation.flags)
+        if evaluation.penalty:
+            notes.append(f"PENALTY {evaluation.penalty}: {evaluation.penalty_message}")
+        return "  ".join(values) + "  " + ", ".join(notes)
+
+
+def _evaluate_command(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    problem = config.problem
+    if args.measure:
+        problem = with_measure(problem, FrequencyMeasure(args.measure))
+    constants = dict(args.const)
+    for name in constants:
+        if name not in problem.primitives.constants:
+            raise ExpressionError(f"--const {name}=...: no constant {name!r} (constants: "
+                                  f"{', '.join(problem.primitives.constants) or 'none'})")
+    laws = [
+        parse_infix(formula, problem.primitives, constants, limits=problem.limits,
+                    default_constant=config.gp.initial_constant)
+        for formula in args.laws
+    ]
+    uncontrolled_amplitudes(problem)  # the quenching yardstick, computed once, outside the timings
+    table = None if args.json else _Table(problem, max(len(f) for f in args.laws))
+    if table:
+        print(table.header(), flush=True)
+    records = []
+    for formula, law in zip(args.laws, laws, strict=True):
+        started = time.perf_counter()
+        evaluation = evaluate(problem, law)
+        elapsed_ms = 1000.0 * (time.perf_counter() - started)
+        if table:
+            print(table.row(formula, evaluation), flush=True)
+        else:
+            records.append(evaluation_record(formula, evaluation, elapsed_ms))
+    if not table:
+        print(json.dumps(records, indent=1))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return args.handler(args)
+    except CrystalboxError as error:
+        print(f"crystalbox: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("crystalbox: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

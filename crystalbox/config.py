@@ -1,0 +1,427 @@
+"""Problem configuration: TOML in, frozen dataclasses out, every value validated.
+
+``load_config(path)`` is the one way to read a configuration. Errors name the key and
+the offending value (``oscillators.omega[1] must be > 0, got -1``); unknown keys are
+errors too, with the nearest known key suggested. The file format is documented key by
+key in ``docs/config.md``; ``examples/sync.toml`` and ``examples/desync.toml`` are the
+paper's two reference experiments.
+"""
+
+from __future__ import annotations
+
+import difflib
+import enum
+import math
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+from .expression import DEFAULT_MAX_BYTES, DEFAULT_MAX_HEIGHT, DEFAULT_MAX_NODES, TreeLimits
+from .frequency import FrequencyMeasure, MeasureSettings
+from .model import OscillatorNetwork, default_sensors, sensor_index
+from .primitives import FUNCTIONS, PAPER_FUNCTION_SET, Primitives
+from .problem import CostKind, Objectives, Problem
+from .simulation import Integrator, SimulationSettings
+
+
+class ConstantOptimizer(enum.StrEnum):
+    """How the constants of a law are fitted before it is scored."""
+
+    LEASTSQ = "leastsq"  # Levenberg–Marquardt, as in the paper
+    NONE = "none"
+
+
+class TreeGeneration(enum.StrEnum):
+    HALF_AND_HALF = "half_and_half"
+
+
+class MultiObjectiveAlgorithm(enum.StrEnum):
+    NSGA2 = "nsga2"
+
+
+class ParentSelection(enum.StrEnum):
+    TOURNAMENT = "tournament"
+
+
+class Breeding(enum.StrEnum):
+    VAR_OR = "var_or"
+
+
+class Crossover(enum.StrEnum):
+    ONE_POINT = "one_point"
+
+
+class Mutation(enum.StrEnum):
+    UNIFORM = "uniform"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GPSettings:
+    """The genetic-programming setup (the paper's table ``tab:setup``)."""
+
+    seed: int
+    population: int = 500
+    generations: int = 20
+    algorithm: MultiObjectiveAlgorithm = MultiObjectiveAlgorithm.NSGA2
+    tree_generation: TreeGeneration = TreeGeneration.HALF_AND_HALF
+    min_height: int = 1
+    max_height: int = 4
+    selection: ParentSelection = ParentSelection.TOURNAMENT
+    tournament_size: int = 2
+    breeding: Breeding = Breeding.VAR_OR
+    crossover: Crossover = Crossover.ONE_POINT
+    crossover_probability: float = 0.5
+    crossover_max_height: int = 20
+    mutation: Mutation = Mutation.UNIFORM
+    mutation_probability: float = 0.2
+    mutation_max_height: int = 20
+    constant_optimizer: ConstantOptimizer = ConstantOptimizer.LEASTSQ
+    initial_constant: float = 1.0
+    target: float | None = None  # stop early once the best first cost is <= target
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ProblemConfig:
+    """A whole configuration: the evaluation problem and the GP that searches it."""
+
+    problem: Problem
+    gp: GPSettings
+    description: str = ""
+
+
+# ------------------------------------------------------------------------------ reading
+
+_MISSING: Any = object()
+
+
+def _show(value: object) -> str:
+    text = repr(value) if isinstance(value, str) else str(value).lower() if isinstance(value, bool) else str(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+class _Table:
+    """One TOML table being read: every key must be taken exactly once."""
+
+    def __init__(self, data: object, path: str) -> None:
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path} must be a table, got {_show(data)}")
+        self.data = data
+        self.path = path
+        self.taken: set[str] = set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def raw(self, name: str, default: Any = _MISSING) -> Any:
+        self.taken.add(name)
+        if name in self.data:
+            return self.data[name]
+        if default is _MISSING:
+            raise ConfigError(f"{self.key(name)} is required")
+        return default
+
+    def table(self, name: str) -> _Table:
+        return _Table(self.raw(name, {}), self.key(name))
+
+    def finish(self) -> None:
+        for name in self.data:
+            if name not in self.taken:
+                close = difflib.get_close_matches(name, sorted(self.taken), n=1)
+                hint = f" (did you mean {self.key(close[0])}?)" if close else f" (known: {', '.join(sorted(self.taken))})"
+                raise ConfigError(f"unknown key {self.key(name)}{hint}")
+
+    # typed readers -------------------------------------------------------------------
+
+    def number(self, name: str, default: Any = _MISSING, check: Callable[[float], str | None] | None = None) -> float:
+        return _number(self.raw(name, default), self.key(name), check)
+
+    def optional_number(self, name: str, check: Callable[[float], str | None] | None = None) -> float | None:
+        value = self.raw(name, None)
+        return None if value is None else _number(value, self.key(name), check)
+
+    def integer(self, name: str, default: Any = _MISSING, minimum: int | None = None) -> int:
+        value = self.raw(name, default)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{self.key(name)} must be an integer, got {_show(value)}")
+        if minimum is not None and value < minimum:
+            raise ConfigError(f"{self.key(name)} must be >= {minimum}, got {_show(value)}")
+        return value
+
+    def string(self, name: str, default: Any = _MISSING) -> str:
+        value = self.raw(name, default)
+        if not isinstance(value, str):
+            raise ConfigError(f"{self.key(name)} must be a string, got {_show(value)}")
+        return value
+
+    def choice(self, name: str, kind: type[enum.StrEnum], default: Any = _MISSING) -> Any:
+        value = self.raw(name, default)
+        if isinstance(value, kind):
+            return value
+        allowed = [member.value for member in kind]
+        if value not in allowed:
+            raise ConfigError(f"{self.key(name)} must be one of {', '.join(map(repr, allowed))}, got {_show(value)}")
+        return kind(value)
+
+    def strings(self, name: str, default: Any = _MISSING) -> tuple[str, ...]:
+        value = self.raw(name, default)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{self.key(name)} must be a list of strings, got {_show(value)}")
+        for i, item in enumerate(value):
+            if not isinstance(item, str):
+                raise ConfigError(f"{self.key(name)}[{i}] must be a string, got {_show(item)}")
+        return tuple(value)
+
+    def vector(self, name: str, size: int | None, default: Any = _MISSING,
+               check: Callable[[float], str | None] | None = None, scalar_ok: bool = False) -> tuple[float, ...]:
+        value = self.raw(name, default)
+        if scalar_ok and not isinstance(value, (list, tuple)):
+            if size is None:
+                raise ConfigError(f"{self.key(name)} must be a list of numbers, got {_show(value)}")
+            return (_number(value, self.key(name), check),) * size
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{self.key(name)} must be a list of numbers, got {_show(value)}")
+        if size is not None and len(value) != size:
+            raise ConfigError(f"{self.key(name)} must have {size} entries (one per oscillator), got {len(value)}")
+        return tuple(_number(item, f"{self.key(name)}[{i}]", check) for i, item in enumerate(value))
+
+    def matrix(self, name: str, size: int, default: Any = _MISSING) -> tuple[tuple[float, ...], ...]:
+        value = self.raw(name, default)
+        if not isinstance(value, (list, tuple)) or len(value) != size:
+            raise ConfigError(f"{self.key(name)} must be a {size}x{size} list of lists, got {_show(value)}")
+        rows = []
+        for i, row in enumerate(value):
+            if not isinstance(row, (list, tuple)) or len(row) != size:
+                raise ConfigError(f"{self.key(name)}[{i}] must be a list of {size} numbers, got {_show(row)}")
+            rows.append(tuple(_number(item, f"{self.key(name)}[{i}][{j}]") for j, item in enumerate(row)))
+        return tuple(rows)
+
+
+def _number(value: object, key: str, check: Callable[[float], str | None] | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{key} must be a number, got {_show(value)}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise ConfigError(f"{key} must be finite, got {_show(value)}")
+    if check is not None:
+        problem = check(number)
+        if problem:
+            raise ConfigError(f"{key} must be {problem}, got {_show(value)}")
+    return number
+
+
+def _positive(x: float) -> str | None:
+    return None if x > 0 else "> 0"
+
+
+def _non_negative(x: float) -> str | None:
+    return None if x >= 0 else ">= 0"
+
+
+def _fraction(x: float) -> str | None:
+    return None if 0 <= x < 1 else "in [0, 1)"
+
+
+def _open_fraction(x: float) -> str | None:
+    return None if 0 < x <= 1 else "in (0, 1]"
+
+
+def _probability(x: float) -> str | None:
+    return None if 0 <= x <= 1 else "in [0, 1]"
+
+
+# ------------------------------------------------------------------------------ sections
+
+
+def _network(root: _Table, control: _Table) -> OscillatorNetwork:
+    oscillators = root.table("oscillators")
+    omega = oscillators.vector("omega", None, check=_positive)
+    if not omega:
+        raise ConfigError("oscillators.omega must list at least one frequency")
+    size = len(omega)
+    network = dict(
+        omega=omega,
+        alpha=oscillators.vector("alpha", size, check=_non_negative, scalar_ok=True),
+        beta=oscillators.vector("beta", size, check=_positive, scalar_ok=True),
+        x_initial=oscillators.vector("x_initial", size),
+        xdot_initial=oscillators.vector("xdot_initial", size),
+    )
+    oscillators.finish()
+    coupling = root.table("coupling")
+    zeros = [[0.0] * size for _ in range(size)]
+    network.update(
+        c1=coupling.number("c1", 0.0),
+        c2=coupling.number("c2", 0.0),
+        kappa=coupling.matrix("kappa", size, zeros),
+        epsilon=coupling.matrix("epsilon", size, zeros),
+    )
+    coupling.finish()
+    network["actuator"] = control.vector("actuator", size, [1.0] * size)
+    return OscillatorNetwork(**network)
+
+
+def _primitives(control: _Table, size: int) -> Primitives:
+    sensors = control.strings("sensors", list(default_sensors(size)))
+    for i, name in enumerate(sensors):
+        try:
+            sensor_index(name, size)
+        except ValueError as error:
+            raise ConfigError(f"control.sensors[{i}]: {error}") from None
+    functions = control.strings("functions", list(PAPER_FUNCTION_SET))
+    for i, name in enumerate(functions):
+        if name not in FUNCTIONS:
+            raise ConfigError(f"control.functions[{i}] must be one of {', '.join(FUNCTIONS)}, got {name!r}")
+    constants = control.strings("constants", ["k"])
+    control.finish()
+    return Primitives(functions=functions, sensors=sensors, constants=constants)
+
+
+def _simulation(root: _Table) -> SimulationSettings:
+    table = root.table("simulation")
+    t_start = table.number("t_start", 0.0)
+    t_end = table.number("t_end")
+    if t_end <= t_start:
+        raise ConfigError(f"simulation.t_end must be > simulation.t_start ({_show(t_start)}), got {_show(t_end)}")
+    settings = SimulationSettings(
+        t_start=t_start,
+        t_end=t_end,
+        n_samples=table.integer("n_samples", minimum=3),
+        integrator=table.choice("integrator", Integrator, Integrator.DOP853),
+        rtol=table.number("rtol", 1e-9, check=_positive),
+        atol=table.number("atol", 1e-11, check=_positive),
+        max_steps=table.integer("max_steps", 500_000, minimum=1),
+        min_step=table.number("min_step", 1e-6, check=_positive),
+        max_abs_state=table.number("max_abs_state", 1e6, check=_positive),
+    )
+    table.finish()
+    return settings
+
+
+def _measure(root: _Table) -> MeasureSettings:
+    table = root.table("measure")
+    settings = MeasureSettings(
+        kind=table.choice("kind", FrequencyMeasure, FrequencyMeasure.PAPER),
+        transient_fraction=table.number("transient_fraction", 0.1, check=_fraction),
+        amplitude_threshold=table.number("amplitude_threshold", 1e-6, check=_non_negative),
+        amplitude_window_fraction=table.number("amplitude_window_fraction", 0.1, check=_open_fraction),
+        quench_fraction=table.number("quench_fraction", 0.05, check=_fraction),
+    )
+    table.finish()
+    return settings
+
+
+def _objectives(root: _Table) -> Objectives:
+    table = root.table("objectives")
+    names = table.strings("costs", ["abs_freq_diff", "length"])
+    allowed = [member.value for member in CostKind]
+    costs = []
+    for i, name in enumerate(names):
+        if name not in allowed:
+            raise ConfigError(f"objectives.costs[{i}] must be one of {', '.join(map(repr, allowed))}, got {name!r}")
+        costs.append(CostKind(name))
+    if not costs:
+        raise ConfigError("objectives.costs must name at least one cost")
+    if len(set(costs)) != len(costs):
+        raise ConfigError(f"objectives.costs must not repeat a cost, got {names}")
+    objectives = Objectives(costs=tuple(costs), penalty=table.number("penalty", 1000.0, check=_positive))
+    table.finish()
+    return objectives
+
+
+def _limits(root: _Table) -> TreeLimits:
+    table = root.table("limits")
+    limits = TreeLimits(
+        max_nodes=table.integer("max_nodes", DEFAULT_MAX_NODES, minimum=1),
+        max_height=table.integer("max_height", DEFAULT_MAX_HEIGHT, minimum=0),
+        max_bytes=table.integer("max_bytes", DEFAULT_MAX_BYTES, minimum=64),
+    )
+    table.finish()
+    return limits
+
+
+def _gp(root: _Table) -> GPSettings:
+    table = root.table("gp")
+    seed = table.integer("seed")
+    settings = GPSettings(
+        seed=seed,
+        population=table.integer("population", 500, minimum=2),
+        generations=table.integer("generations", 20, minimum=0),
+        algorithm=table.choice("algorithm", MultiObjectiveAlgorithm, MultiObjectiveAlgorithm.NSGA2),
+        tree_generation=table.choice("tree_generation", TreeGeneration, TreeGeneration.HALF_AND_HALF),
+        min_height=table.integer("min_height", 1, minimum=0),
+        max_height=table.integer("max_height", 4, minimum=0),
+        selection=table.choice("selection", ParentSelection, ParentSelection.TOURNAMENT),
+        tournament_size=table.integer("tournament_size", 2, minimum=1),
+        breeding=table.choice("breeding", Breeding, Breeding.VAR_OR),
+        crossover=table.choice("crossover", Crossover, Crossover.ONE_POINT),
+        crossover_probability=table.number("crossover_probability", 0.5, check=_probability),
+        crossover_max_height=table.integer("crossover_max_height", 20, minimum=0),
+        mutation=table.choice("mutation", Mutation, Mutation.UNIFORM),
+        mutation_probability=table.number("mutation_probability", 0.2, check=_probability),
+        mutation_max_height=table.integer("mutation_max_height", 20, minimum=0),
+        constant_optimizer=table.choice("constant_optimizer", ConstantOptimizer, ConstantOptimizer.LEASTSQ),
+        initial_constant=table.number("initial_constant", 1.0),
+        target=table.optional_number("target"),
+    )
+    if settings.max_height < settings.min_height:
+        raise ConfigError(f"gp.max_height must be >= gp.min_height ({settings.min_height}), got {settings.max_height}")
+    if settings.crossover_probability + settings.mutation_probability > 1:
+        raise ConfigError(
+            "gp.crossover_probability + gp.mutation_probability must be <= 1 (varOr picks one of them), got "
+            f"{settings.crossover_probability} + {settings.mutation_probability}"
+        )
+    table.finish()
+    return settings
+
+
+def parse_config(data: dict, *, name: str = "problem") -> ProblemConfig:
+    """Validate a parsed TOML document (a dict) into a :class:`ProblemConfig`.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first offending key and its value.
+    """
+    root = _Table(data, "")
+    problem_name = root.string("name", name)
+    description = root.string("description", "")
+    control = root.table("control")
+    network = _network(root, control)
+    primitives = _primitives(control, network.size)
+    problem = Problem(
+        name=problem_name,
+        network=network,
+        primitives=primitives,
+        simulation=_simulation(root),
+        measure=_measure(root),
+        objectives=_objectives(root),
+        limits=_limits(root),
+    )
+    gp_settings = _gp(root)
+    root.finish()
+    return ProblemConfig(problem=problem, gp=gp_settings, description=description)
+
+
+def load_config(path: str | Path) -> ProblemConfig:
+    """Read and validate a TOML problem configuration.
+
+    Raises
+    ------
+    ConfigError
+        If the file cannot be read, is not TOML, or fails validation.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"cannot read {path}: {error}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path} is not valid TOML: {error}") from None
+    try:
+        return parse_config(data, name=path.stem)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None

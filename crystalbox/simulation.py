@@ -1,0 +1,218 @@
+"""Reference simulation of the controlled oscillator network (the oracle).
+
+It integrates with scipy's DOP853 (explicit Runge–Kutta of order 8(5,3), Hairer, Nørsett
+& Wanner, *Solving ODEs I*, §II.10) at tight tolerances, stepping the solver object by
+hand so that the work per candidate is bounded (step budget, minimum step size, a bound
+on the state) and the n output samples come from the solver's dense output. It is slow
+(a Python right-hand side, about 10 µs a call, 0.5–3 million calls per evaluation); the
+workers' compiled kernel is checked against it.
+
+Failure is data: :class:`IntegrationStatus` says why a run stopped, and nothing a
+candidate does raises out of :func:`simulate`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.integrate import DOP853, RK45
+
+from .expression import ControlLaw, law_function
+from .model import OscillatorNetwork, sensor_index, vector_field, vector_field_coefficients
+
+
+class IntegrationStatus(enum.Enum):
+    """Why an integration stopped. ``value`` is the reason code, ``message`` says more."""
+
+    SUCCESS = ("success", "integrated to t_end")
+    NON_FINITE = ("non_finite", "the control or the state became NaN or infinite")
+    STATE_BOUND = ("state_bound", "|state| exceeded simulation.max_abs_state: the law drives the system to blow up")
+    MAX_STEPS = ("max_steps", "simulation.max_steps reached before t_end: the law makes the system stiff")
+    STEP_COLLAPSE = ("step_collapse", "the step size fell below simulation.min_step")
+
+    def __init__(self, code: str, message: str) -> None:
+        self.code = code
+        self.message = message
+
+    @property
+    def ok(self) -> bool:
+        return self is IntegrationStatus.SUCCESS
+
+
+class Integrator(enum.StrEnum):
+    """Which scipy solver the reference uses."""
+
+    DOP853 = "DOP853"
+    RK45 = "RK45"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SimulationSettings:
+    """Time window, sampling, tolerances and the work budget of one simulation.
+
+    Parameters
+    ----------
+    t_start, t_end
+        Integration window; samples are ``linspace(t_start, t_end, n_samples)``.
+    n_samples
+        Number of output samples.
+    integrator, rtol, atol
+        The reference's scipy solver and its tolerances.
+    max_steps
+        Accepted steps after which the candidate is given up (``max_steps``).
+    min_step
+        Step size below which the candidate is given up (``step_collapse``).
+    max_abs_state
+        Bound on every state component (``state_bound``).
+    """
+
+    t_start: float = 0.0
+    t_end: float
+    n_samples: int
+    integrator: Integrator = Integrator.DOP853
+    rtol: float = 1e-9
+    atol: float = 1e-11
+    max_steps: int = 500_000
+    min_step: float = 1e-6
+    max_abs_state: float = 1e6
+
+    def sample_times(self) -> np.ndarray:
+        return np.linspace(self.t_start, self.t_end, self.n_samples)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Trajectory:
+    """Result of :func:`simulate`.
+
+    ``states`` has shape ``(n_samples, 2N)`` with columns ``x_0 … x_{N-1}, ẋ_0 … ẋ_{N-1}``;
+    when the integration failed, samples after ``t_reached`` are NaN.
+    """
+
+    t: np.ndarray
+    states: np.ndarray
+    status: IntegrationStatus
+    t_reached: float
+    steps: int
+    rhs_calls: int
+
+    @property
+    def size(self) -> int:
+        return self.states.shape[1] // 2
+
+    @property
+    def x(self) -> np.ndarray:
+        return self.states[:, : self.size]
+
+    @property
+    def xdot(self) -> np.ndarray:
+        return self.states[:, self.size :]
+
+
+class _Stop(Exception):
+    """Raised inside the right-hand side to end a candidate's integration."""
+
+    def __init__(self, status: IntegrationStatus) -> None:
+        super().__init__(status.message)
+        self.status = status
+
+
+def controlled_rhs(network: OscillatorNetwork, law: ControlLaw, sensors: Sequence[str], max_abs_state: float):
+    """The right-hand side ``f(t, y)`` of the controlled network as a Python function.
+
+    It raises the private ``_Stop`` on a non-finite control or a state out of bounds;
+    :func:`simulate` catches it.
+    """
+    coefficients = vector_field_coefficients(network)
+    size = network.size
+    positions = {name: sensor_index(name, size) for name in sensors}
+    control = law_function(law, positions)
+
+    def rhs(t: float, y: np.ndarray) -> np.ndarray:
+        values = y.tolist()
+        for value in values:
+            if not -max_abs_state <= value <= max_abs_state:  # also catches NaN
+                raise _Stop(IntegrationStatus.NON_FINITE if math.isnan(value) else IntegrationStatus.STATE_BOUND)
+        try:
+            u = control(values)
+        except (OverflowError, ValueError):
+            raise _Stop(IntegrationStatus.NON_FINITE) from None
+        if not math.isfinite(u):
+            raise _Stop(IntegrationStatus.NON_FINITE)
+        return vector_field(y, u, coefficients)
+
+    return rhs
+
+
+_SOLVERS = {Integrator.DOP853: DOP853, Integrator.RK45: RK45}
+
+
+def simulate(
+    network: OscillatorNetwork,
+    law: ControlLaw,
+    sensors: Sequence[str],
+    settings: SimulationSettings,
+) -> Trajectory:
+    """Integrate the controlled network and sample it at ``settings.sample_times()``.
+
+    Parameters
+    ----------
+    network
+        The oscillators, their coupling, actuator and initial state.
+    law
+        The control law; it reads the state components named in ``sensors``.
+    sensors
+        Sensor names, ``x<i>`` or ``xdot<i>``.
+    settings
+        Window, sampling, tolerances and work budget.
+
+    Returns
+    -------
+    Trajectory
+        Never raises for anything the law does; see ``Trajectory.status``.
+    """
+    rhs = controlled_rhs(network, law, sensors, settings.max_abs_state)
+    t_samples = settings.sample_times()
+    states = np.full((len(t_samples), 2 * network.size), np.nan)
+    states[0] = network.initial_state()
+    next_sample = 1
+    steps = 0
+    status = IntegrationStatus.SUCCESS
+    solver = None
+    try:
+        solver = _SOLVERS[settings.integrator](
+            rhs, settings.t_start, network.initial_state(), settings.t_end, rtol=settings.rtol, atol=settings.atol
+        )
+        while solver.status == "running":
+            solver.step()
+            steps += 1
+            if solver.status == "failed":
+                status = IntegrationStatus.STEP_COLLAPSE
+                break
+            end = int(np.searchsorted(t_samples, solver.t, side="right"))
+            if end > next_sample:
+                states[next_sample:end] = solver.dense_output()(t_samples[next_sample:end]).T
+                next_sample = end
+            if solver.status != "running":
+                break
+            if steps >= settings.max_steps:
+                status = IntegrationStatus.MAX_STEPS
+                break
+            if solver.step_size < settings.min_step:
+                status = IntegrationStatus.STEP_COLLAPSE
+                break
+    except _Stop as stop:
+        status = stop.status
+    if status.ok and not np.all(np.isfinite(states)):
+        status = IntegrationStatus.NON_FINITE
+    return Trajectory(
+        t=t_samples,
+        states=states,
+        status=status,
+        t_reached=float(solver.t) if solver is not None else settings.t_start,
+        steps=steps,
+        rhs_calls=int(solver.nfev) if solver is not None else 0,
+    )
