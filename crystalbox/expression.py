@@ -237,7 +237,7 @@ def decode_law(data: bytes, primitives: Primitives, limits: TreeLimits = TreeLim
             bytes(data),
             raw=False,
             strict_map_key=True,
-            max_array_len=limits.max_nodes,
+            max_array_len=limits.max_nodes + 1,  # one more, so that our own check reports it
             max_map_len=max(64, len(primitives.constants) + 2),
             max_str_len=1024,
             max_bin_len=0,
@@ -266,10 +266,12 @@ def law_from_deap(
     """
     tokens: list[Token] = []
     for node in tree:
-        if isinstance(node, gp.Primitive) or node.name in primitives.sensors or node.name in primitives.constants:
+        if isinstance(node, gp.Primitive):
             tokens.append(node.name)
+        elif isinstance(node.value, str):  # an argument (sensor) or a named constant
+            tokens.append(node.value)
         else:
-            tokens.append(float(node.value))
+            tokens.append(node.value)  # a literal; make_law checks it is a finite number
     return make_law(tokens, constants, primitives=primitives, limits=limits, default_constant=default_constant)
 
 
@@ -331,16 +333,18 @@ def _infix(node: tuple) -> str:
     if token == "neg":
         child = args[0]
         text = _infix(child)
-        return f"-({text})" if _precedence(child) <= 3 else f"-{text}"
+        # "-2.5" would read back as a literal and "--x" is hard to read: parenthesise both.
+        return f"-({text})" if _precedence(child) <= 3 or isinstance(child[0], float) else f"-{text}"
     return f"{token}({', '.join(_infix(a) for a in args)})"
 
 
 def to_infix(law: ControlLaw) -> str:
-    """The law as a formula that :func:`parse_infix` reads back into the same tree.
-
-    Negative float literals print as ``-2.5`` and are read back as literals.
-    """
+    """The law as a formula that :func:`parse_infix` reads back into the same tree."""
     return _infix(_subtrees(law.tokens))
+
+
+def _is_number(node: ast.AST) -> bool:
+    return isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool)
 
 
 def parse_infix(
@@ -353,9 +357,11 @@ def parse_infix(
 ) -> ControlLaw:
     """Read a formula typed by a user (``"-xdot0*exp(exp(k)+cos(k))"``) into a law.
 
-    ``+ - *`` map to ``add sub mul``, unary ``-`` to ``neg`` (a minus directly before a
-    number gives a negative literal), ``f(a, …)`` to the function ``f`` of the
-    primitive set. The tree keeps the shape the formula has as written, so its length is
+    ``+ - *`` map to ``add sub mul``, unary ``-`` to ``neg``, ``f(a, …)`` to the function
+    ``f`` of the primitive set. A minus written directly before a number is part of the
+    number: ``-26*xdot0`` is ``mul(-26.0, xdot0)`` (length 3) while ``-(26)*xdot0`` is
+    ``mul(neg(26.0), xdot0)``. The
+    tree keeps the shape the formula has as written, so its length is
     the formula's node count. Python's :mod:`ast` reads the text; nothing is evaluated.
 
     Raises
@@ -390,9 +396,7 @@ def parse_infix(
             visit(node.right, height + 1)
         elif isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
             operand = node.operand
-            if isinstance(operand, ast.Constant) and not isinstance(operand.value, bool) and isinstance(
-                operand.value, (int, float)
-            ):
+            if _is_number(operand) and (operand.lineno, operand.col_offset) == (node.lineno, node.col_offset + 1):
                 tokens.append(-_check_number(operand.value, "number"))
             else:
                 need("neg", "unary '-'")
@@ -414,9 +418,7 @@ def parse_infix(
             if primitives.arity(node.id) != 0:
                 raise _fail(f"unknown name {node.id!r} ({primitives.describe()})")
             tokens.append(node.id)
-        elif isinstance(node, ast.Constant) and not isinstance(node.value, bool) and isinstance(
-            node.value, (int, float)
-        ):
+        elif _is_number(node):
             tokens.append(_check_number(node.value, "number"))
         else:
             raise _fail(f"{ast.unparse(node)[:60]!r} is not allowed in a control law ({primitives.describe()})")

@@ -56,25 +56,34 @@ class OscillatorNetwork:
 
 @dataclass(frozen=True, slots=True)
 class VectorFieldCoefficients:
-    """The network's parameters as arrays, prepared once for fast right-hand-side calls."""
+    """The network's parameters as read-only arrays, prepared once per simulation.
+
+    The acceleration is ``linear @ state + (α − αβ x²) ẋ + g u`` with
+    ``linear = [−diag(ω²) + c1 κ | c2 ε]`` (N × 2N): one matrix product instead of three
+    keeps a right-hand-side call at a few microseconds.
+    """
 
     size: int
-    omega_squared: np.ndarray
+    linear: np.ndarray
     alpha: np.ndarray
-    beta: np.ndarray
-    position_coupling: np.ndarray  # c1·κ
-    velocity_coupling: np.ndarray  # c2·ε
+    alpha_beta: np.ndarray
     actuator: np.ndarray
 
 
 def vector_field_coefficients(network: OscillatorNetwork) -> VectorFieldCoefficients:
-    """Arrays of the network's parameters, read-only, for :func:`vector_field`."""
+    """Arrays of the network's parameters for :func:`vector_field`."""
+    omega = np.asarray(network.omega, dtype=float)
+    alpha = np.asarray(network.alpha, dtype=float)
+    linear = np.hstack(
+        (
+            -np.diag(omega**2) + network.c1 * np.asarray(network.kappa, dtype=float),
+            network.c2 * np.asarray(network.epsilon, dtype=float),
+        )
+    )
     arrays = dict(
-        omega_squared=np.asarray(network.omega, dtype=float) ** 2,
-        alpha=np.asarray(network.alpha, dtype=float),
-        beta=np.asarray(network.beta, dtype=float),
-        position_coupling=network.c1 * np.asarray(network.kappa, dtype=float),
-        velocity_coupling=network.c2 * np.asarray(network.epsilon, dtype=float),
+        linear=linear,
+        alpha=alpha,
+        alpha_beta=alpha * np.asarray(network.beta, dtype=float),
         actuator=np.asarray(network.actuator, dtype=float),
     )
     for value in arrays.values():
@@ -103,10 +112,8 @@ def vector_field(state: np.ndarray, actuation: float, coefficients: VectorFieldC
     x = state[:n]
     v = state[n:]
     acceleration = (
-        -coefficients.omega_squared * x
-        + coefficients.alpha * v * (1.0 - coefficients.beta * x * x)
-        + coefficients.position_coupling @ x
-        + coefficients.velocity_coupling @ v
+        coefficients.linear @ state
+        + (coefficients.alpha - coefficients.alpha_beta * x * x) * v
         + coefficients.actuator * actuation
     )
     return np.concatenate((v, acceleration))

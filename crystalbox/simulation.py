@@ -31,7 +31,7 @@ class IntegrationStatus(enum.Enum):
     SUCCESS = ("success", "integrated to t_end")
     NON_FINITE = ("non_finite", "the control or the state became NaN or infinite")
     STATE_BOUND = ("state_bound", "|state| exceeded simulation.max_abs_state: the law drives the system to blow up")
-    MAX_STEPS = ("max_steps", "simulation.max_steps reached before t_end: the law makes the system stiff")
+    MAX_STEPS = ("max_steps", "the law needs more than simulation.max_steps steps: it makes the system stiff")
     STEP_COLLAPSE = ("step_collapse", "the step size fell below simulation.min_step")
 
     def __init__(self, code: str, message: str) -> None:
@@ -63,7 +63,9 @@ class SimulationSettings:
     integrator, rtol, atol
         The reference's scipy solver and its tolerances.
     max_steps
-        Accepted steps after which the candidate is given up (``max_steps``).
+        Most accepted steps a candidate may take (``max_steps``); one whose pace
+        (steps per unit time so far, checked every 1000 steps) projects more steps over
+        the window is given up early.
     min_step
         Step size below which the candidate is given up (``step_collapse``).
     max_abs_state
@@ -120,11 +122,11 @@ class _Stop(Exception):
         self.status = status
 
 
-def controlled_rhs(network: OscillatorNetwork, law: ControlLaw, sensors: Sequence[str], max_abs_state: float):
+def controlled_rhs(network: OscillatorNetwork, law: ControlLaw, sensors: Sequence[str]):
     """The right-hand side ``f(t, y)`` of the controlled network as a Python function.
 
-    It raises the private ``_Stop`` on a non-finite control or a state out of bounds;
-    :func:`simulate` catches it.
+    It raises the private ``_Stop`` on a non-finite state or control (NaN would poison
+    the solver's step-size control); :func:`simulate` catches it.
     """
     coefficients = vector_field_coefficients(network)
     size = network.size
@@ -133,21 +135,24 @@ def controlled_rhs(network: OscillatorNetwork, law: ControlLaw, sensors: Sequenc
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         values = y.tolist()
-        for value in values:
-            if not -max_abs_state <= value <= max_abs_state:  # also catches NaN
-                raise _Stop(IntegrationStatus.NON_FINITE if math.isnan(value) else IntegrationStatus.STATE_BOUND)
+        if not all(map(math.isfinite, values)):
+            raise _Stop(IntegrationStatus.NON_FINITE)
         try:
             u = control(values)
         except (OverflowError, ValueError):
             raise _Stop(IntegrationStatus.NON_FINITE) from None
         if not math.isfinite(u):
             raise _Stop(IntegrationStatus.NON_FINITE)
-        return vector_field(y, u, coefficients)
+        derivative = vector_field(y, u, coefficients)
+        if not np.isfinite(derivative).all():
+            raise _Stop(IntegrationStatus.NON_FINITE)
+        return derivative
 
     return rhs
 
 
 _SOLVERS = {Integrator.DOP853: DOP853, Integrator.RK45: RK45}
+_PACE_CHECK = 1000  # steps between checks of the projected step count
 
 
 def simulate(
@@ -174,13 +179,21 @@ def simulate(
     Trajectory
         Never raises for anything the law does; see ``Trajectory.status``.
     """
-    rhs = controlled_rhs(network, law, sensors, settings.max_abs_state)
+    rhs = controlled_rhs(network, law, sensors)
+    # Overflow inside the vector field is a property of the candidate, reported through
+    # the status, not a warning to the operator.
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _integrate(rhs, network, settings)
+
+
+def _integrate(rhs, network: OscillatorNetwork, settings: SimulationSettings) -> Trajectory:
     t_samples = settings.sample_times()
     states = np.full((len(t_samples), 2 * network.size), np.nan)
     states[0] = network.initial_state()
     next_sample = 1
     steps = 0
     status = IntegrationStatus.SUCCESS
+    span = settings.t_end - settings.t_start
     solver = None
     try:
         solver = _SOLVERS[settings.integrator](
@@ -196,9 +209,18 @@ def simulate(
             if end > next_sample:
                 states[next_sample:end] = solver.dense_output()(t_samples[next_sample:end]).T
                 next_sample = end
+            # The bound is checked on accepted states only: the stages of a step that the
+            # error control rejects may stray far without meaning anything.
+            if np.max(np.abs(solver.y)) > settings.max_abs_state:
+                status = IntegrationStatus.STATE_BOUND
+                break
             if solver.status != "running":
                 break
-            if steps >= settings.max_steps:
+            # Stop a stiff candidate as soon as its pace shows it would need more than
+            # max_steps, not after max_steps: that bounds its cost by the pace check.
+            if steps >= settings.max_steps or (
+                steps % _PACE_CHECK == 0 and steps * span > settings.max_steps * (solver.t - settings.t_start)
+            ):
                 status = IntegrationStatus.MAX_STEPS
                 break
             if solver.step_size < settings.min_step:
