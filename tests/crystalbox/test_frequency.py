@@ -45,10 +45,10 @@ def test_amplitudes_use_the_trailing_window():
 
 
 def test_kuramoto_order_parameter_limits():
-    t = np.linspace(0.0, 500.0, 20001)
+    t = np.linspace(0.0, 2000.0, 80001)
     locked = np.column_stack([np.cos(t), 3.0 * np.cos(t + 0.2)])
     r = kuramoto_order_parameter(locked)
-    inner = slice(1000, -1000)  # the discrete Hilbert transform has edge effects
+    inner = slice(2000, -2000)  # the discrete Hilbert transform has edge effects
     np.testing.assert_allclose(r[inner], math.cos(0.1), atol=1e-3)  # |e^{i0} + e^{i0.2}| / 2
     drifting = np.column_stack([np.cos(t), np.cos(1.1 * t)])
     r = kuramoto_order_parameter(drifting)[inner]
