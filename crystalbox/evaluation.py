@@ -30,7 +30,8 @@ import numpy as np
 from .expression import ControlLaw
 from .frequency import FrequencyMeasure, amplitudes, observed_frequencies
 from .problem import CostKind, Problem
-from .simulation import IntegrationStatus, Trajectory, simulate
+from .model import OscillatorNetwork
+from .simulation import SimulationSettings, Trajectory, simulate
 
 logger = logging.getLogger(__name__)
 
@@ -117,17 +118,24 @@ def score_trajectory(
     )
 
 
-@functools.lru_cache(maxsize=32)
 def uncontrolled_amplitudes(problem: Problem) -> np.ndarray | None:
     """Amplitudes of the uncontrolled system (u = 0), the yardstick for quenching.
 
-    None (and a warning in the log) if the uncontrolled system itself fails to integrate.
+    Cached on what they depend on (not on the frequency measure). None, and a warning in
+    the log, if the uncontrolled system itself fails to integrate.
     """
-    trajectory = simulate(problem.network, UNCONTROLLED, problem.primitives.sensors, problem.simulation)
+    return _uncontrolled_amplitudes(problem.network, problem.simulation, problem.measure.amplitude_window_fraction)
+
+
+@functools.lru_cache(maxsize=32)
+def _uncontrolled_amplitudes(
+    network: OscillatorNetwork, simulation: SimulationSettings, window_fraction: float
+) -> np.ndarray | None:
+    trajectory = simulate(network, UNCONTROLLED, (), simulation)
     if not trajectory.status.ok:
-        logger.warning("uncontrolled system of %r fails (%s): no quenching flags", problem.name, trajectory.status.message)
+        logger.warning("the uncontrolled system fails (%s): no quenching flags", trajectory.status.message)
         return None
-    result = amplitudes(trajectory.x, problem.measure.amplitude_window_fraction)
+    result = amplitudes(trajectory.x, window_fraction)
     result.setflags(write=False)
     return result
 

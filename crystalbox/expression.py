@@ -343,6 +343,13 @@ def to_infix(law: ControlLaw) -> str:
     return _infix(_subtrees(law.tokens))
 
 
+_OPERATOR_SYMBOLS = {
+    ast.Div: "/", ast.FloorDiv: "//", ast.Mod: "%", ast.Pow: "**", ast.MatMult: "@", ast.LShift: "<<",
+    ast.RShift: ">>", ast.BitOr: "|", ast.BitXor: "^", ast.BitAnd: "&", ast.UAdd: "unary +", ast.Not: "not",
+    ast.Invert: "~",
+}
+
+
 def _is_number(node: ast.AST) -> bool:
     return isinstance(node, ast.Constant) and isinstance(node.value, (int, float)) and not isinstance(node.value, bool)
 
@@ -394,7 +401,10 @@ def parse_infix(
             tokens.append(name)
             visit(node.left, height + 1)
             visit(node.right, height + 1)
-        elif isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+        elif isinstance(node, (ast.BinOp, ast.UnaryOp)) and not isinstance(node.op, ast.USub):
+            symbol = _OPERATOR_SYMBOLS.get(type(node.op), type(node.op).__name__)
+            raise _fail(f"operator {symbol!r} is not in the function set: {', '.join(primitives.functions)}")
+        elif isinstance(node, ast.UnaryOp):
             operand = node.operand
             if _is_number(operand) and (operand.lineno, operand.col_offset) == (node.lineno, node.col_offset + 1):
                 tokens.append(-_check_number(operand.value, "number"))

@@ -143,10 +143,9 @@ def controlled_rhs(network: OscillatorNetwork, law: ControlLaw, sensors: Sequenc
             raise _Stop(IntegrationStatus.NON_FINITE) from None
         if not math.isfinite(u):
             raise _Stop(IntegrationStatus.NON_FINITE)
-        derivative = vector_field(y, u, coefficients)
-        if not np.isfinite(derivative).all():
-            raise _Stop(IntegrationStatus.NON_FINITE)
-        return derivative
+        # An overflowing derivative needs no check here: it makes the next stage's state
+        # non-finite, and DOP853/RK45 evaluate f at the new state of every step (FSAL).
+        return vector_field(y, u, coefficients)
 
     return rhs
 

@@ -1,0 +1,82 @@
+"""`crystalbox evaluate`, run as a real process on a short version of the sync preset."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+CRYSTALBOX = Path(sys.executable).with_name("crystalbox")
+
+
+@pytest.fixture(scope="module")
+def short_sync(tmp_path_factory) -> Path:
+    """The sync preset over 100 periods instead of 2000 (same sample step)."""
+    text = (ROOT / "examples" / "sync.toml").read_text()
+    t_end = 100 * 2 * math.pi / math.log(4)
+    text = text.replace("t_end = 9064.720283654387", f"t_end = {t_end!r}").replace("n_samples = 40000", "n_samples = 2000")
+    path = tmp_path_factory.mktemp("config") / "short.toml"
+    path.write_text(text)
+    return path
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([str(CRYSTALBOX), *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
+
+
+def test_json_output_has_the_documented_keys(short_sync):
+    laws = ["0", "cos(xdot1)", "-xdot0", "exp(exp(exp(xdot0)))"]
+    result = run("evaluate", str(short_sync), "--json", "--", *laws)
+    assert result.returncode == 0, result.stderr
+    records = json.loads(result.stdout)
+    assert [r["law"] for r in records] == laws
+    for record in records:
+        assert set(record) == {"law", "length", "omega", "amplitude", "costs", "flags", "penalty", "elapsed_ms"}
+        assert isinstance(record["elapsed_ms"], float) and record["elapsed_ms"] > 0
+    uncontrolled, cos_law, neg_law, blow_up = records
+    assert uncontrolled["length"] == 1 and uncontrolled["penalty"] is None and uncontrolled["flags"] == []
+    assert uncontrolled["costs"][0] == pytest.approx(abs(uncontrolled["omega"][0] - uncontrolled["omega"][1]))
+    assert cos_law["costs"] == [0.0, 2.0]
+    assert "quenched:0" in neg_law["flags"]
+    assert blow_up["penalty"] in {"non_finite", "state_bound", "max_steps", "step_collapse"}
+    assert blow_up["omega"] == [None, None] and blow_up["costs"] == [1000.0, 4.0]
+
+
+def test_table_output_and_overrides(short_sync):
+    result = run("evaluate", str(short_sync), "--measure", "robust", "--const", "k=0", "--", "0", "k", "-26*xdot0")
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].split()[:4] == ["law", "Ω0", "Ω1", "Γ1"]
+    rows = {line.split()[0]: line.split() for line in lines[2:]}
+    assert set(rows) == {"0", "k", "-26*xdot0"}
+    assert rows["k"][1:4] == rows["0"][1:4]  # with k = 0 the law k is the uncontrolled system
+    assert "quenched:0" in rows["-26*xdot0"][-1]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["evaluate", "{config}", "xdot0 / xdot1"], "not in the function set"),
+        (["evaluate", "{config}", "tan(xdot0)"], "unknown function 'tan'"),
+        (["evaluate", "{config}", "--const", "q=1", "xdot0"], "no constant 'q'"),
+        (["evaluate", "examples/missing.toml", "xdot0"], "cannot read"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(short_sync, args, message):
+    result = run(*[a.replace("{config}", str(short_sync)) for a in args])
+    assert result.returncode == 2
+    assert result.stdout == ""
+    assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr
+
+
+def test_bad_config_key_exits_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((ROOT / "examples" / "sync.toml").read_text().replace("alpha = 0.1", "alpha = -0.1"))
+    result = run("evaluate", str(bad), "xdot0")
+    assert result.returncode == 2
+    assert "oscillators.alpha must be >= 0, got -0.1" in result.stderr
