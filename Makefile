@@ -17,7 +17,7 @@ venv: $(STAMP)
 # The reference evaluation of the paper's six synchronising controls (and the
 # uncontrolled system, law 0) on the sync preset.
 demo: $(STAMP)
-	$(BIN)/crystalbox evaluate examples/sync.toml -- 0 'cos(xdot1)' 'cos(xdot0)' '-xdot0' 'sin(xdot1)' '-xdot1' 'sin(xdot0)'
+	$(BIN)/crystalbox evaluate examples/sync.toml --evaluator reference -- 0 'cos(xdot1)' 'cos(xdot0)' '-xdot0' 'sin(xdot1)' '-xdot1' 'sin(xdot0)'
 
 # Every test, the slow end-to-end ones included, on all cores.
 test: $(STAMP)

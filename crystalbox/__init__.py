@@ -29,7 +29,7 @@ from .frequency import FrequencyMeasure, MeasureSettings, kuramoto_order_paramet
 from .model import OscillatorNetwork, vector_field, vector_field_coefficients
 from .primitives import Primitives, deap_primitive_set
 from .problem import CostKind, Objectives, Problem
-from .simulation import IntegrationStatus, SimulationSettings, Trajectory, simulate
+from .simulation import IntegrationStatus, KernelSettings, SimulationSettings, Trajectory, simulate
 
 try:
     __version__ = version("crystalbox")
@@ -38,7 +38,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 __all__ = [
     "ConfigError", "ControlLaw", "CostKind", "CrystalboxError", "Evaluation", "ExpressionError",
-    "FrequencyMeasure", "GPSettings", "IntegrationStatus", "MeasureSettings", "Objectives",
+    "FrequencyMeasure", "GPSettings", "IntegrationStatus", "KernelSettings", "MeasureSettings", "Objectives",
     "OscillatorNetwork", "Primitives", "Problem", "ProblemConfig", "ProtocolError", "SimulationSettings",
     "Trajectory", "TreeLimits", "__version__", "decode_law", "deap_primitive_set", "encode_law", "evaluate",
     "kuramoto_order_parameter", "law_from_deap", "law_from_wire", "law_to_deap", "law_to_wire", "load_config",

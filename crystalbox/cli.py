@@ -3,20 +3,23 @@
 Sub-commands
 ------------
 ``evaluate CONFIG LAW ...``
-    Score control laws on a problem with the reference evaluator and print a table
-    (or ``--json``). ``0`` is the uncontrolled system; put ``--`` before laws that begin
+    Score control laws on a problem with the workers' compiled kernel (or
+    ``--evaluator reference``) and print a table (or ``--json``). ``0`` is the uncontrolled system; put ``--`` before laws that begin
     with ``-``.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import math
 import sys
 import time
 from collections.abc import Sequence
+
+from workers.fast import FastEvaluator, warm_up
 
 from . import __version__
 from .config import load_config
@@ -48,8 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = commands.add_parser(
         "evaluate",
-        help="score control laws with the reference evaluator",
-        description="Score control laws on a problem with the reference evaluator. "
+        help="score control laws on a problem",
+        description="Score control laws on a problem. "
         "The law 0 is the uncontrolled system; write '--' before laws that begin with '-'.",
     )
     ev.add_argument("config", help="problem configuration (TOML), e.g. examples/sync.toml")
@@ -58,6 +61,10 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument(
         "--const", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE",
         help="value of a constant (default 1.0, the paper's initial guess); repeatable",
+    )
+    ev.add_argument(
+        "--evaluator", choices=["fast", "reference"], default="fast",
+        help="the workers' compiled kernel (default) or the scipy reference (seconds per law)",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON array instead of a table")
     ev.set_defaults(handler=_evaluate_command)
@@ -132,14 +139,21 @@ def _evaluate_command(args: argparse.Namespace) -> int:
                     default_constant=config.gp.initial_constant)
         for formula in args.laws
     ]
-    uncontrolled_amplitudes(problem)  # the quenching yardstick, computed once, outside the timings
+    # Compilation and the quenching yardstick (the uncontrolled system) are start-up,
+    # outside the per-law timings.
+    if args.evaluator == "fast":
+        warm_up()
+        score = FastEvaluator(problem).evaluate
+    else:
+        uncontrolled_amplitudes(problem)
+        score = functools.partial(evaluate, problem)
     table = None if args.json else _Table(problem, max(len(f) for f in args.laws))
     if table:
         print(table.header(), flush=True)
     records = []
     for formula, law in zip(args.laws, laws, strict=True):
         started = time.perf_counter()
-        evaluation = evaluate(problem, law)
+        evaluation = score(law)
         elapsed_ms = 1000.0 * (time.perf_counter() - started)
         if table:
             print(table.row(formula, evaluation), flush=True)

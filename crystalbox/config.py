@@ -24,7 +24,7 @@ from .frequency import FrequencyMeasure, MeasureSettings
 from .model import OscillatorNetwork, default_sensors, sensor_index
 from .primitives import FUNCTIONS, PAPER_FUNCTION_SET, Primitives
 from .problem import CostKind, Objectives, Problem
-from .simulation import Integrator, SimulationSettings
+from .simulation import Integrator, KernelSettings, SimulationSettings
 
 
 class ConstantOptimizer(enum.StrEnum):
@@ -299,6 +299,16 @@ def _simulation(root: _Table) -> SimulationSettings:
     return settings
 
 
+def _kernel(root: _Table) -> KernelSettings:
+    table = root.table("kernel")
+    settings = KernelSettings(
+        rtol=table.number("rtol", 1e-6, check=_positive),
+        atol=table.number("atol", 1e-9, check=_positive),
+    )
+    table.finish()
+    return settings
+
+
 def _measure(root: _Table) -> MeasureSettings:
     table = root.table("measure")
     settings = MeasureSettings(
@@ -395,6 +405,7 @@ def parse_config(data: dict, *, name: str = "problem") -> ProblemConfig:
         network=network,
         primitives=primitives,
         simulation=_simulation(root),
+        kernel=_kernel(root),
         measure=_measure(root),
         objectives=_objectives(root),
         limits=_limits(root),

@@ -31,7 +31,7 @@ from .expression import ControlLaw
 from .frequency import FrequencyMeasure, amplitudes, observed_frequencies
 from .problem import CostKind, Problem
 from .model import OscillatorNetwork
-from .simulation import SimulationSettings, Trajectory, simulate
+from .simulation import IntegrationStatus, SimulationSettings, Trajectory, simulate
 
 logger = logging.getLogger(__name__)
 
@@ -80,31 +80,38 @@ def costs_of(problem: Problem, law: ControlLaw, omega: np.ndarray | None) -> tup
     return tuple(values)
 
 
-def score_trajectory(
-    problem: Problem, law: ControlLaw, trajectory: Trajectory, uncontrolled_amplitude: np.ndarray | None
+def score_measurements(
+    problem: Problem,
+    law: ControlLaw,
+    status: IntegrationStatus,
+    omega: np.ndarray,
+    amplitude: np.ndarray,
+    uncontrolled_amplitude: np.ndarray | None,
+    *,
+    steps: int,
+    rhs_calls: int,
 ) -> Evaluation:
-    """Costs, amplitudes and flags of a simulated trajectory (pure; no simulation)."""
-    settings = problem.measure
+    """Costs, flags and penalty from measured frequencies and amplitudes (pure).
+
+    Every evaluator (the reference here, the workers' compiled kernel) ends in this one
+    function, so they cannot disagree on what a measurement scores.
+    """
     size = problem.network.size
-    if not trajectory.status.ok:
+    if not status.ok:
         nan = (math.nan,) * size
         return Evaluation(
             law=law, omega=nan, amplitude=nan, costs=costs_of(problem, law, None), flags=(),
-            penalty=trajectory.status.code, penalty_message=trajectory.status.message,
-            steps=trajectory.steps, rhs_calls=trajectory.rhs_calls,
+            penalty=status.code, penalty_message=status.message, steps=steps, rhs_calls=rhs_calls,
         )
-    x = trajectory.x
-    omega = observed_frequencies(trajectory.t, x, settings)
-    amplitude = amplitudes(x, settings.amplitude_window_fraction)
     flags: list[str] = []
     if uncontrolled_amplitude is not None:
-        quenched = amplitude < settings.quench_fraction * uncontrolled_amplitude
+        quenched = amplitude < problem.measure.quench_fraction * uncontrolled_amplitude
         flags += [f"quenched:{j}" for j in np.flatnonzero(quenched)]
         if quenched.all():
             flags.append("oscillation_killed")
     missing = np.flatnonzero(np.isnan(omega))
     flags += [f"no_frequency:{j}" for j in missing]
-    penalised = settings.kind is FrequencyMeasure.ROBUST and len(missing) > 0
+    penalised = problem.measure.kind is FrequencyMeasure.ROBUST and len(missing) > 0
     return Evaluation(
         law=law,
         omega=tuple(float(w) for w in omega),
@@ -113,8 +120,24 @@ def score_trajectory(
         flags=tuple(flags),
         penalty=NO_FREQUENCY if penalised else None,
         penalty_message=NO_FREQUENCY_MESSAGE if penalised else None,
-        steps=trajectory.steps,
-        rhs_calls=trajectory.rhs_calls,
+        steps=steps,
+        rhs_calls=rhs_calls,
+    )
+
+
+def score_trajectory(
+    problem: Problem, law: ControlLaw, trajectory: Trajectory, uncontrolled_amplitude: np.ndarray | None
+) -> Evaluation:
+    """Measure a simulated trajectory and score it (pure; no simulation)."""
+    size = problem.network.size
+    if trajectory.status.ok:
+        omega = observed_frequencies(trajectory.t, trajectory.x, problem.measure)
+        amplitude = amplitudes(trajectory.x, problem.measure.amplitude_window_fraction)
+    else:
+        omega = amplitude = np.full(size, np.nan)
+    return score_measurements(
+        problem, law, trajectory.status, omega, amplitude, uncontrolled_amplitude,
+        steps=trajectory.steps, rhs_calls=trajectory.rhs_calls,
     )
 
 

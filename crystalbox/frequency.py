@@ -95,7 +95,7 @@ def observed_frequencies(t: np.ndarray, x: np.ndarray, settings: MeasureSettings
         span = t[-1] - t[0]
         centred = x - x.mean(axis=0)
         return np.array([np.pi * crossing_count(centred[:, j]) / span for j in range(x.shape[1])])
-    start = int(settings.transient_fraction * len(t))
+    start = transient_start(len(t), settings.transient_fraction)
     tw, xw = t[start:], x[start:]
     omega = np.full(x.shape[1], np.nan)
     for j in range(x.shape[1]):
@@ -108,9 +108,19 @@ def observed_frequencies(t: np.ndarray, x: np.ndarray, settings: MeasureSettings
     return omega
 
 
+def transient_start(n_samples: int, transient_fraction: float) -> int:
+    """Index of the first sample the ``robust`` measure keeps."""
+    return int(transient_fraction * n_samples)
+
+
+def amplitude_window_start(n_samples: int, window_fraction: float) -> int:
+    """Index of the first sample of the trailing amplitude window."""
+    return min(n_samples - 1, int((1.0 - window_fraction) * n_samples))
+
+
 def amplitudes(x: np.ndarray, window_fraction: float = 0.1) -> np.ndarray:
     """Half of max − min of each column over the trailing ``window_fraction`` of samples."""
-    start = min(len(x) - 1, int((1.0 - window_fraction) * len(x)))
+    start = amplitude_window_start(len(x), window_fraction)
     tail = x[start:]
     return 0.5 * (tail.max(axis=0) - tail.min(axis=0))
 

@@ -9,7 +9,7 @@ from .expression import TreeLimits
 from .frequency import MeasureSettings
 from .model import OscillatorNetwork
 from .primitives import Primitives
-from .simulation import SimulationSettings
+from .simulation import KernelSettings, SimulationSettings
 
 
 class CostKind(enum.StrEnum):
@@ -49,6 +49,7 @@ class Problem:
     network: OscillatorNetwork
     primitives: Primitives
     simulation: SimulationSettings
+    kernel: KernelSettings = KernelSettings()
     measure: MeasureSettings = MeasureSettings()
     objectives: Objectives = Objectives()
     limits: TreeLimits = TreeLimits()

@@ -87,6 +87,19 @@ class SimulationSettings:
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
+class KernelSettings:
+    """Tolerances of the workers' compiled Dormand–Prince 5(4) kernel.
+
+    rtol 1e-6 / atol 1e-9 is the loosest setting that ranks the paper's laws as a tight
+    reference does; window, sampling and work budget are those of
+    :class:`SimulationSettings`.
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-9
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
 class Trajectory:
     """Result of :func:`simulate`.
 

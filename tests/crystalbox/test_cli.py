@@ -47,6 +47,16 @@ def test_json_output_has_the_documented_keys(short_sync):
     assert blow_up["omega"] == [None, None] and blow_up["costs"] == [1000.0, 4.0]
 
 
+def test_both_evaluators_print_the_same_record(short_sync):
+    laws = ["0", "sin(exp(xdot0))", "exp(exp(exp(xdot0)))"]
+    fast = json.loads(run("evaluate", str(short_sync), "--json", "--evaluator", "fast", *laws).stdout)
+    reference = json.loads(run("evaluate", str(short_sync), "--json", "--evaluator", "reference", *laws).stdout)
+    for f, r in zip(fast, reference, strict=True):
+        assert set(f) == set(r) and f["law"] == r["law"] and f["length"] == r["length"]
+        assert (f["penalty"] is None) == (r["penalty"] is None) and f["flags"] == r["flags"]
+        assert f["costs"] == pytest.approx(r["costs"], abs=2e-3)
+
+
 def test_table_output_and_overrides(short_sync):
     result = run("evaluate", str(short_sync), "--measure", "robust", "--const", "k=0", "--", "0", "k", "-26*xdot0")
     assert result.returncode == 0, result.stderr

@@ -11,6 +11,7 @@ import math
 import pytest
 
 from crystalbox import FrequencyMeasure, evaluate, parse_infix
+from crystalbox.corpus import DESYNC_TABLE, SYNC_TABLE_LAWS
 from crystalbox.evaluation import with_measure
 
 pytestmark = pytest.mark.slow
@@ -37,23 +38,9 @@ def test_uncontrolled_desync_preset_is_locked(desync_config):
     assert -math.log(_gamma(desync_config, "0")) <= math.pi / span + 1e-12
 
 
-# Table two_vdp_sync_results: all six reach |Ω0 − Ω1| = 0.
-@pytest.mark.parametrize("formula", ["cos(xdot1)", "cos(xdot0)", "-xdot0", "sin(xdot1)", "-xdot1", "sin(xdot0)"])
+@pytest.mark.parametrize("formula", SYNC_TABLE_LAWS)
 def test_sync_table(sync_config, formula):
     assert _gamma(sync_config, formula) == 0.0
-
-
-# Table two_vdp_desync_results: exp(−|Ω0 − Ω1|) to the printed three decimals.
-DESYNC_TABLE = [
-    ("-xdot0*exp(exp(k) + cos(k))", 0.248),
-    ("cos(exp(xdot1 + cos(cos(xdot0))))", 0.258),
-    ("cos(exp(exp(xdot0)))", 0.875),
-    ("sin(exp(xdot0))", 0.912),
-    ("exp(k)", 0.999),
-    ("xdot1", 1.000),
-    ("xdot0", 1.000),
-    ("k", 1.000),
-]
 
 
 @pytest.mark.parametrize(("formula", "expected"), DESYNC_TABLE)

@@ -1,0 +1,189 @@
+"""The compiled kernel against the paper's tables, analytic limits and the reference."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from crystalbox import (
+    FrequencyMeasure,
+    MeasureSettings,
+    OscillatorNetwork,
+    Primitives,
+    Problem,
+    SimulationSettings,
+    evaluate,
+    make_law,
+    parse_infix,
+)
+from crystalbox.corpus import DESYNC_TABLE, SYNC_TABLE_LAWS, random_laws
+from crystalbox.evaluation import with_measure
+from crystalbox.expression import law_function
+from crystalbox.primitives import FUNCTIONS
+from workers import kernel
+from workers.fast import FastEvaluator, compile_program, warm_up
+
+EVERYTHING = Primitives(functions=tuple(FUNCTIONS), sensors=("x0", "x1", "xdot0", "xdot1"), constants=("k", "c"))
+POSITIONS = {"x0": 0, "x1": 1, "xdot0": 2, "xdot1": 3}
+
+
+def _trees():
+    leaves = st.one_of(st.sampled_from(EVERYTHING.sensors + EVERYTHING.constants), st.floats(-3, 3)).map(
+        lambda t: (t,)
+    )
+
+    def extend(children):
+        return st.one_of(
+            [
+                st.tuples(st.just(name), *([children] * FUNCTIONS[name].arity)).map(lambda t: (t[0],) + sum(t[1:], ()))
+                for name in EVERYTHING.functions
+            ]
+        )
+
+    return st.recursive(leaves, extend, max_leaves=12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(tokens=_trees(), state=st.lists(st.floats(-2, 2), min_size=4, max_size=4), k=st.floats(-2, 2))
+def test_program_interpreter_computes_what_the_law_says(tokens, state, k):
+    law = make_law(tokens, {"k": k, "c": 0.5}, primitives=EVERYTHING)
+    program = compile_program(law, POSITIONS)
+    try:
+        expected = law_function(law, POSITIONS)(state)
+    except OverflowError:
+        expected = math.inf  # the kernel carries it as a non-finite value instead
+    got = kernel.control_value(program.ops, program.args, program.constants, np.array(state), np.empty(len(law.tokens)))
+    if math.isfinite(expected) and abs(expected) < 1e300:
+        assert got == pytest.approx(expected, rel=1e-14, abs=1e-300)
+    else:
+        assert not math.isfinite(got) or abs(got) >= 1e300
+
+
+@pytest.fixture(scope="module")
+def sync_fast(sync_config):
+    return FastEvaluator(sync_config.problem)
+
+
+@pytest.fixture(scope="module")
+def desync_fast(desync_config):
+    return FastEvaluator(desync_config.problem)
+
+
+def test_warm_up_reports_its_time():
+    assert 0.0 <= warm_up() < 120.0
+
+
+def test_kernel_reproduces_the_sync_table(sync_fast, sync_config):
+    laws = [parse_infix(f, sync_config.problem.primitives) for f in SYNC_TABLE_LAWS]
+    results = sync_fast.evaluate_many(laws)
+    assert [r.costs[0] for r in results] == [0.0] * 6
+    uncontrolled = sync_fast.evaluate(parse_infix("0", sync_config.problem.primitives))
+    net = sync_config.problem.network
+    detuning = net.omega[1] - net.omega[0]
+    assert uncontrolled.costs[0] == pytest.approx(math.sqrt(detuning**2 - net.c2**2), abs=1e-3)  # Adler
+
+
+def test_kernel_reproduces_the_desync_table(desync_fast, desync_config):
+    laws = [parse_infix(f, desync_config.problem.primitives) for f, _ in DESYNC_TABLE]
+    for (formula, expected), result in zip(DESYNC_TABLE, desync_fast.evaluate_many(laws), strict=True):
+        assert result.costs[0] == pytest.approx(expected, abs=0.002), formula
+    best = desync_fast.evaluate(parse_infix("-xdot0*exp(exp(k) + cos(k))", desync_config.problem.primitives))
+    assert "quenched:0" in best.flags
+
+
+@pytest.mark.parametrize(("omega", "alpha", "beta"), [(1.0, 0.1, 4.0), (math.log(4), 0.1, 1.0)])
+def test_kernel_finds_the_analytic_limit_cycle(omega, alpha, beta):
+    t_end = 150 * 2 * math.pi / omega
+    problem = Problem(
+        name="single",
+        network=OscillatorNetwork(
+            omega=(omega,), alpha=(alpha,), beta=(beta,), c1=0.0, c2=0.0, kappa=((0.0,),), epsilon=((0.0,),),
+            actuator=(1.0,), x_initial=(0.1,), xdot_initial=(0.0,),
+        ),
+        primitives=Primitives(sensors=("xdot0",)),
+        simulation=SimulationSettings(t_end=t_end, n_samples=3000),
+        measure=MeasureSettings(kind=FrequencyMeasure.ROBUST),
+    )
+    result = FastEvaluator(problem, flag_quenching=False).evaluate(parse_infix("0", problem.primitives))
+    assert result.amplitude[0] == pytest.approx(2 / math.sqrt(beta), rel=0.01)
+    assert result.omega[0] == pytest.approx(omega, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    "formula",
+    ["exp(exp(exp(xdot0)))", "xdot0*xdot0", "exp(exp(xdot0*xdot0))", "-exp(exp(exp(k)))*xdot0", "-1000*xdot0"],
+)
+def test_blow_ups_end_within_the_budget_like_the_reference(sync_fast, sync_config, formula):
+    problem = sync_config.problem
+    law = parse_infix(formula, problem.primitives)
+    started = time.perf_counter()
+    fast = sync_fast.evaluate(law)
+    elapsed = time.perf_counter() - started
+    assert elapsed < 1.0
+    assert fast.penalty is not None and fast.costs == (problem.objectives.penalty, float(law.length))
+    assert evaluate(problem, law, flag_quenching=False).penalty is not None  # the reference penalises it too
+
+
+def test_state_bound_and_step_budget_are_enforced(sync_config):
+    problem = sync_config.problem
+    law = parse_infix("xdot0", problem.primitives)  # anti-damping: amplitude about 6.6
+    bounded = replace(problem, simulation=replace(problem.simulation, max_abs_state=5.0))
+    assert FastEvaluator(bounded, flag_quenching=False).evaluate(law).penalty == "state_bound"
+    few = replace(problem, simulation=replace(problem.simulation, max_steps=100))
+    assert FastEvaluator(few, flag_quenching=False).evaluate(law).penalty == "max_steps"
+    coarse = replace(problem, simulation=replace(problem.simulation, min_step=1.0))
+    assert FastEvaluator(coarse, flag_quenching=False).evaluate(law).penalty == "step_collapse"
+
+
+def test_batches_give_the_same_results_as_single_calls(sync_fast, sync_config):
+    primitives = sync_config.problem.primitives
+    laws = random_laws(primitives, 12, seed=7)
+    one_by_one = [sync_fast.evaluate(law) for law in laws]
+    assert sync_fast.evaluate_many(laws) == one_by_one
+    assert sync_fast.evaluate_many(laws[::-1]) == one_by_one[::-1]  # order of a batch does not matter
+
+
+def test_many_constant_values_in_one_call(sync_fast, sync_config):
+    law = parse_infix("-k*xdot0", sync_config.problem.primitives)
+    values = [{"k": k} for k in (0.0, 0.01, 0.5, 1.0, 26.0)]
+    batch = sync_fast.evaluate_constants(law, values)
+    single = [sync_fast.evaluate(law.with_constants(v)) for v in values]
+    assert batch == single
+    assert batch[0].costs[0] == pytest.approx(0.0336, abs=2e-3)  # k = 0 is uncontrolled
+    assert batch[3].costs[0] == 0.0 and "quenched:0" in batch[4].flags
+
+
+def test_robust_measure_matches_the_reference_one(desync_config):
+    problem = with_measure(desync_config.problem, FrequencyMeasure.ROBUST)
+    problem = replace(problem, simulation=replace(problem.simulation, t_end=problem.simulation.t_end / 10,
+                                                  n_samples=4000))
+    law = parse_infix("sin(exp(xdot0))", problem.primitives)
+    fast = FastEvaluator(problem, flag_quenching=False).evaluate(law)
+    tight = replace(problem, simulation=replace(problem.simulation, rtol=1e-10, atol=1e-12))
+    reference = evaluate(tight, law, flag_quenching=False)
+    np.testing.assert_allclose(fast.omega, reference.omega, atol=1e-4)
+    np.testing.assert_allclose(fast.amplitude, reference.amplitude, rtol=1e-4)
+
+
+# A seeded subset of the agreement study (benchmarks/agreement.py runs the whole corpus
+# against the reference at rtol 1e-10). One test per tree, so that pytest-xdist spreads
+# the reference simulations (10-30 s each) over the cores.
+AGREEMENT_SUBSET = random_laws(Primitives(), 40, seed=40)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("index", range(len(AGREEMENT_SUBSET)), ids=lambda i: str(AGREEMENT_SUBSET[i]))
+def test_seeded_random_tree_agrees_with_the_reference(sync_fast, sync_config, index):
+    problem = sync_config.problem
+    assert problem.primitives == Primitives()
+    law = AGREEMENT_SUBSET[index]
+    fast = sync_fast.evaluate(law)
+    reference = evaluate(problem, law, flag_quenching=False)
+    assert (fast.penalty is None) == (reference.penalty is None), (fast.penalty, reference.penalty)
+    assert fast.costs[0] == pytest.approx(reference.costs[0], abs=1e-3)

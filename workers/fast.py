@@ -1,0 +1,206 @@
+"""The fast evaluator: control laws as kernel programs, results as crystalbox Evaluations.
+
+:class:`FastEvaluator` prepares a problem's arrays once, then scores one law, a batch
+of laws, or many constant values of one law per kernel call. It ends in
+:func:`crystalbox.evaluation.score_measurements`, the scoring the reference uses, so the
+two evaluators differ only in how they integrate.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from crystalbox import ControlLaw, Evaluation, FrequencyMeasure, IntegrationStatus, Problem, vector_field_coefficients
+from crystalbox.evaluation import UNCONTROLLED, score_measurements
+from crystalbox.frequency import amplitude_window_start, transient_start
+from crystalbox.model import sensor_index
+from crystalbox.primitives import FUNCTIONS
+
+from . import kernel
+
+logger = logging.getLogger(__name__)
+
+STATUS_BY_CODE = {
+    kernel.SUCCESS: IntegrationStatus.SUCCESS,
+    kernel.NON_FINITE: IntegrationStatus.NON_FINITE,
+    kernel.STATE_BOUND: IntegrationStatus.STATE_BOUND,
+    kernel.MAX_STEPS: IntegrationStatus.MAX_STEPS,
+    kernel.STEP_COLLAPSE: IntegrationStatus.STEP_COLLAPSE,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Program:
+    """A control law as the kernel runs it.
+
+    ``ops``/``args`` are in reversed prefix order; ``constants`` holds the named constants
+    first (``constant_slots`` maps their names to indices), then the literals.
+    """
+
+    ops: np.ndarray
+    args: np.ndarray
+    constants: np.ndarray
+    constant_slots: Mapping[str, int]
+
+
+def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Program:
+    """Translate a law's tokens into a kernel program (no code generation, no eval)."""
+    values = law.constant_values
+    slots = {name: i for i, name in enumerate(sorted(values))}
+    constants = [values[name] for name in sorted(values)]
+    ops, args = [], []
+    for token in reversed(law.tokens):
+        if isinstance(token, float):
+            ops.append(kernel.OP_CONST)
+            args.append(len(constants))
+            constants.append(token)
+        elif token in FUNCTIONS:
+            ops.append(kernel.OPCODES[token])
+            args.append(0)
+        elif token in slots:
+            ops.append(kernel.OP_CONST)
+            args.append(slots[token])
+        else:
+            ops.append(kernel.OP_SENSOR)
+            args.append(sensor_positions[token])
+    return Program(
+        ops=np.array(ops, dtype=np.int64),
+        args=np.array(args, dtype=np.int64),
+        constants=np.array(constants, dtype=np.float64),
+        constant_slots=slots,
+    )
+
+
+class FastEvaluator:
+    """Scores laws on one problem with the compiled kernel.
+
+    Parameters
+    ----------
+    problem
+        The problem; its ``kernel`` settings give the tolerances, its ``simulation``
+        settings the window, samples and work budget.
+    flag_quenching
+        Compare amplitudes with the uncontrolled system's (integrated once, here).
+    """
+
+    def __init__(self, problem: Problem, *, flag_quenching: bool = True) -> None:
+        self.problem = problem
+        network = problem.network
+        coefficients = vector_field_coefficients(network)
+        self._network_arrays = (
+            network.size, coefficients.linear, coefficients.alpha, coefficients.alpha_beta, coefficients.actuator,
+        )
+        simulation = problem.simulation
+        self._t_samples = simulation.sample_times()
+        self._y0 = network.initial_state()
+        self._budget = (
+            problem.kernel.rtol, problem.kernel.atol, simulation.max_steps, simulation.min_step,
+            simulation.max_abs_state,
+        )
+        measure = problem.measure
+        n_samples = simulation.n_samples
+        self._measure = (
+            measure.kind is FrequencyMeasure.ROBUST,
+            transient_start(n_samples, measure.transient_fraction),
+            measure.amplitude_threshold,
+            amplitude_window_start(n_samples, measure.amplitude_window_fraction),
+        )
+        self._positions = {name: sensor_index(name, network.size) for name in problem.primitives.sensors}
+        self._uncontrolled: np.ndarray | None = None
+        if flag_quenching:
+            (reference,) = self._run([compile_program(UNCONTROLLED, self._positions)])
+            if reference[0] == kernel.SUCCESS:
+                self._uncontrolled = reference[3]
+            else:
+                logger.warning("the uncontrolled system fails (%s): no quenching flags", STATUS_BY_CODE[reference[0]])
+
+    @property
+    def uncontrolled_amplitude(self) -> np.ndarray | None:
+        return self._uncontrolled
+
+    def _run(self, programs: Sequence[Program]) -> list[tuple[int, int, int, np.ndarray, np.ndarray]]:
+        count = len(programs)
+        size = self.problem.network.size
+        program_offsets = np.zeros(count + 1, dtype=np.int64)
+        constant_offsets = np.zeros(count + 1, dtype=np.int64)
+        program_offsets[1:] = np.cumsum([len(p.ops) for p in programs])
+        constant_offsets[1:] = np.cumsum([len(p.constants) for p in programs])
+        ops = np.concatenate([p.ops for p in programs]) if count else np.empty(0, np.int64)
+        args = np.concatenate([p.args for p in programs]) if count else np.empty(0, np.int64)
+        constants = np.concatenate([p.constants for p in programs] + [np.empty(0)])
+        status = np.empty(count, dtype=np.int64)
+        steps = np.empty(count, dtype=np.int64)
+        rhs_calls = np.empty(count, dtype=np.int64)
+        omega = np.empty((count, size))
+        amplitude = np.empty((count, size))
+        kernel.evaluate_batch(
+            self._y0, self._t_samples, *self._budget, *self._network_arrays,
+            ops, args, program_offsets, constants, constant_offsets, *self._measure,
+            status, steps, rhs_calls, omega, amplitude,
+        )
+        return [(int(status[b]), int(steps[b]), int(rhs_calls[b]), omega[b], amplitude[b]) for b in range(count)]
+
+    def _score(self, law: ControlLaw, result: tuple) -> Evaluation:
+        code, steps, rhs_calls, omega, amplitude = result
+        return score_measurements(
+            self.problem, law, STATUS_BY_CODE[code], omega, amplitude, self._uncontrolled,
+            steps=steps, rhs_calls=rhs_calls,
+        )
+
+    def evaluate(self, law: ControlLaw) -> Evaluation:
+        """Score one law."""
+        return self.evaluate_many([law])[0]
+
+    def evaluate_many(self, laws: Sequence[ControlLaw]) -> list[Evaluation]:
+        """Score many laws in one kernel call."""
+        results = self._run([compile_program(law, self._positions) for law in laws])
+        return [self._score(law, result) for law, result in zip(laws, results, strict=True)]
+
+    def evaluate_constants(self, law: ControlLaw, values: Sequence[Mapping[str, float]]) -> list[Evaluation]:
+        """Score one law at many constant values (for the constant optimiser), in one call."""
+        program = compile_program(law, self._positions)
+        variants = []
+        for assignment in values:
+            constants = program.constants.copy()
+            for name, value in assignment.items():
+                if name in program.constant_slots:
+                    constants[program.constant_slots[name]] = float(value)
+            variants.append(Program(program.ops, program.args, constants, program.constant_slots))
+        results = self._run(variants)
+        return [self._score(law.with_constants(a), r) for a, r in zip(values, results, strict=True)]
+
+
+def warm_up() -> float:
+    """Compile the kernel, or load it from numba's cache, and return the seconds it took.
+
+    Workers call this at start so that the first candidate does not pay for compilation.
+    """
+    started = time.perf_counter()
+    tiny = Problem(
+        name="warm-up",
+        network=_WARM_UP_NETWORK,
+        primitives=_WARM_UP_PRIMITIVES,
+        simulation=_WARM_UP_SIMULATION,
+    )
+    FastEvaluator(tiny).evaluate(UNCONTROLLED)
+    elapsed = time.perf_counter() - started
+    logger.info("evaluation kernel ready in %.2f s", elapsed)
+    return elapsed
+
+
+def _warm_up_problem_parts():
+    from crystalbox import OscillatorNetwork, Primitives, SimulationSettings
+
+    network = OscillatorNetwork(
+        omega=(1.0,), alpha=(0.1,), beta=(1.0,), c1=0.0, c2=0.0, kappa=((0.0,),), epsilon=((0.0,),),
+        actuator=(1.0,), x_initial=(1.0,), xdot_initial=(0.0,),
+    )
+    return network, Primitives(sensors=("xdot0",)), SimulationSettings(t_end=1.0, n_samples=3)
+
+
+_WARM_UP_NETWORK, _WARM_UP_PRIMITIVES, _WARM_UP_SIMULATION = _warm_up_problem_parts()

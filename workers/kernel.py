@@ -1,0 +1,386 @@
+"""The compiled evaluation kernel: Dormand–Prince 5(4) with an interpreted control law.
+
+One numba compilation serves every candidate and every network of the model's family:
+the control law is not compiled, it is a small stack program (opcodes, arguments and a
+constant table) that the right-hand side interprets at each call, and the network comes
+in as arrays (N oscillators, any coupling).
+
+Integrator
+    Dormand & Prince, "A family of embedded Runge–Kutta formulae", J. Comp. Appl. Math.
+    6 (1980): order 5 with an embedded order-4 error estimate, FSAL, seven stages of
+    which six are new per step. Step-size control is scipy's ``RK45`` exactly (RMS
+    error norm scaled by ``atol + max(|y|, |y_new|) rtol``, safety 0.9, factors in
+    [0.2, 10], no growth right after a rejection, Hairer's initial step). Samples come
+    from Shampine's quartic dense output (Math. Comp. 46, 1986), as scipy's.
+Measurement
+    The frequency measures and amplitudes of :mod:`crystalbox.frequency`, computed on
+    the samples inside the kernel; only the numbers leave it.
+Failure
+    Status codes equal to :class:`crystalbox.IntegrationStatus` members (see
+    :data:`STATUS_BY_CODE`): a non-finite state or control, a state beyond the bound, a
+    step size below the minimum, or a step count (or pace) beyond the budget.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# --- opcodes of the control-law program, evaluated in reversed prefix order -------------
+OP_SENSOR = 0  # push state[arg]
+OP_CONST = 1  # push constants[arg]
+OP_ADD = 2
+OP_SUB = 3
+OP_MUL = 4
+OP_NEG = 5
+OP_SIN = 6
+OP_COS = 7
+OP_EXP = 8
+
+OPCODES = {"add": OP_ADD, "sub": OP_SUB, "mul": OP_MUL, "neg": OP_NEG, "sin": OP_SIN, "cos": OP_COS, "exp": OP_EXP}
+
+# --- status codes --------------------------------------------------------------------
+SUCCESS = 0
+NON_FINITE = 1
+STATE_BOUND = 2
+MAX_STEPS = 3
+STEP_COLLAPSE = 4
+
+PACE_CHECK = 1000  # as the reference: steps between checks of the projected step count
+
+# --- Dormand–Prince 5(4) tableau -------------------------------------------------------
+_C = np.array([0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0])
+_A = np.array(
+    [
+        [0.0, 0.0, 0.0, 0.0, 0.0],
+        [1 / 5, 0.0, 0.0, 0.0, 0.0],
+        [3 / 40, 9 / 40, 0.0, 0.0, 0.0],
+        [44 / 45, -56 / 15, 32 / 9, 0.0, 0.0],
+        [19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729, 0.0],
+        [9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656],
+    ]
+)
+_B = np.array([35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84])
+_E = np.array([-71 / 57600, 0.0, 71 / 16695, -71 / 1920, 17253 / 339200, -22 / 525, 1 / 40])
+# Dense output: y(t_old + x h) = y_old + h Σ_i K_i Σ_p P[i, p] x^(p+1)
+_P = np.array(
+    [
+        [1.0, -8048581381 / 2820520608, 8663915743 / 2820520608, -12715105075 / 11282082432],
+        [0.0, 0.0, 0.0, 0.0],
+        [0.0, 131558114200 / 32700410799, -68118460800 / 10900136933, 87487479700 / 32700410799],
+        [0.0, -1754552775 / 470086768, 14199869525 / 1410260304, -10690763975 / 1880347072],
+        [0.0, 127303824393 / 49829197408, -318862633887 / 49829197408, 701980252875 / 199316789632],
+        [0.0, -282668133 / 205662961, 2019193451 / 616988883, -1453857185 / 822651844],
+        [0.0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423],
+    ]
+)
+for _table in (_C, _A, _B, _E, _P):
+    _table.setflags(write=False)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
+def control_value(ops, args, constants, y, stack):
+    """Run a control-law program on the state ``y``; ``stack`` is scratch space."""
+    top = -1
+    for i in range(ops.shape[0]):
+        op = ops[i]
+        if op == OP_SENSOR:
+            top += 1
+            stack[top] = y[args[i]]
+        elif op == OP_CONST:
+            top += 1
+            stack[top] = constants[args[i]]
+        elif op == OP_NEG:
+            stack[top] = -stack[top]
+        elif op == OP_SIN:
+            stack[top] = math.sin(stack[top])
+        elif op == OP_COS:
+            stack[top] = math.cos(stack[top])
+        elif op == OP_EXP:
+            stack[top] = math.exp(stack[top])
+        else:
+            # reversed prefix order: the first operand is on top
+            first = stack[top]
+            second = stack[top - 1]
+            top -= 1
+            if op == OP_ADD:
+                stack[top] = first + second
+            elif op == OP_SUB:
+                stack[top] = first - second
+            else:
+                stack[top] = first * second
+    return stack[0]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
+def _rhs(y, out, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
+    """Controlled vector field into ``out``; returns False if the control is non-finite.
+
+    A non-finite state is caught once per step through the error norm (see
+    :func:`integrate`): checking every stage input cost a third of the kernel's time.
+    """
+    u = control_value(ops, args, constants, y, stack)
+    if not u - u == 0.0:  # NaN or ±inf; cheaper than math.isfinite here
+        return False
+    for i in range(n):
+        x = y[i]
+        v = y[n + i]
+        acc = (alpha[i] - alpha_beta[i] * x * x) * v + actuator[i] * u
+        for j in range(2 * n):
+            acc += linear[i, j] * y[j]
+        out[i] = v
+        out[n + i] = acc
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def _ulp_above(t):
+    """Distance from t to the next larger double, ``nextafter(t, inf) - t`` for t >= 0."""
+    if t == 0.0:
+        return 5e-324
+    _, exponent = math.frexp(abs(t))
+    return math.ldexp(1.0, exponent - 53)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def _rms(values, scale):
+    total = 0.0
+    for i in range(values.shape[0]):
+        r = values[i] / scale[i]
+        total += r * r
+    return math.sqrt(total / values.shape[0])
+
+
+# Tableau entries by name, so the stages below read as the method's definition.
+_A21 = _A[1, 0]
+_A31, _A32 = _A[2, 0], _A[2, 1]
+_A41, _A42, _A43 = _A[3, 0], _A[3, 1], _A[3, 2]
+_A51, _A52, _A53, _A54 = _A[4, 0], _A[4, 1], _A[4, 2], _A[4, 3]
+_A61, _A62, _A63, _A64, _A65 = _A[5, 0], _A[5, 1], _A[5, 2], _A[5, 3], _A[5, 4]
+_B1, _B3, _B4, _B5, _B6 = _B[0], _B[2], _B[3], _B[4], _B[5]
+_E1, _E3, _E4, _E5, _E6, _E7 = _E[0], _E[2], _E[3], _E[4], _E[5], _E[6]
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def integrate(
+    y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+    n, linear, alpha, alpha_beta, actuator, ops, args, constants, positions,
+):
+    """Integrate one candidate; positions x(t_k) go into ``positions`` (n_samples × N).
+
+    Returns ``(status, steps, rhs_calls)``. Mirrors the reference's loop order: step,
+    sample, bound check, end check, step budget and pace, minimum step.
+    """
+    dim = 2 * n
+    n_samples = t_samples.shape[0]
+    t0 = t_samples[0]
+    t_end = t_samples[n_samples - 1]
+    span = t_end - t0
+    stack = np.empty(max(ops.shape[0], 1))
+    k1 = np.empty(dim)
+    k2 = np.empty(dim)
+    k3 = np.empty(dim)
+    k4 = np.empty(dim)
+    k5 = np.empty(dim)
+    k6 = np.empty(dim)
+    k7 = np.empty(dim)
+    y = y0.copy()
+    y_new = np.empty(dim)
+    stage = np.empty(dim)
+    error = np.empty(dim)
+    scale = np.empty(dim)
+    q = np.empty(7)
+    for j in range(n):
+        positions[0, j] = y[j]
+    for k in range(1, n_samples):
+        for j in range(n):
+            positions[k, j] = math.nan
+    rhs_calls = 1
+    if not _rhs(y, k1, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
+        return NON_FINITE, 0, rhs_calls
+
+    # Hairer's initial step (scipy's select_initial_step, error estimator order 4)
+    for i in range(dim):
+        scale[i] = atol + abs(y[i]) * rtol
+    d0 = _rms(y, scale)
+    d1 = _rms(k1, scale)
+    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
+    h0 = min(h0, span)
+    for i in range(dim):
+        stage[i] = y[i] + h0 * k1[i]
+    rhs_calls += 1
+    if not _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
+        return NON_FINITE, 0, rhs_calls
+    for i in range(dim):
+        error[i] = k2[i] - k1[i]
+    d2 = _rms(error, scale) / h0
+    if d1 <= 1e-15 and d2 <= 1e-15:
+        h1 = max(1e-6, h0 * 1e-3)
+    else:
+        h1 = (0.01 / max(d1, d2)) ** (1 / 5)
+    h_abs = min(100 * h0, h1, span)
+
+    t = t0
+    steps = 0
+    next_sample = 1
+    while True:
+        spacing = 10 * _ulp_above(t)  # scipy's smallest step at t
+        if h_abs < spacing:
+            h_abs = spacing
+        rejected = False
+        while True:
+            if h_abs < spacing:
+                return STEP_COLLAPSE, steps, rhs_calls
+            t_new = t + h_abs
+            if t_new > t_end:
+                t_new = t_end
+            h = t_new - t
+            h_abs = abs(h)
+            for i in range(dim):
+                stage[i] = y[i] + h * (_A21 * k1[i])
+            ok = _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            if ok:
+                for i in range(dim):
+                    stage[i] = y[i] + h * (_A31 * k1[i] + _A32 * k2[i])
+                ok = _rhs(stage, k3, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            if ok:
+                for i in range(dim):
+                    stage[i] = y[i] + h * (_A41 * k1[i] + _A42 * k2[i] + _A43 * k3[i])
+                ok = _rhs(stage, k4, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            if ok:
+                for i in range(dim):
+                    stage[i] = y[i] + h * (_A51 * k1[i] + _A52 * k2[i] + _A53 * k3[i] + _A54 * k4[i])
+                ok = _rhs(stage, k5, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            if ok:
+                for i in range(dim):
+                    stage[i] = y[i] + h * (_A61 * k1[i] + _A62 * k2[i] + _A63 * k3[i] + _A64 * k4[i] + _A65 * k5[i])
+                ok = _rhs(stage, k6, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            if ok:
+                for i in range(dim):
+                    y_new[i] = y[i] + h * (_B1 * k1[i] + _B3 * k3[i] + _B4 * k4[i] + _B5 * k5[i] + _B6 * k6[i])
+                ok = _rhs(y_new, k7, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            rhs_calls += 6
+            if not ok:
+                return NON_FINITE, steps, rhs_calls
+            for i in range(dim):
+                error[i] = h * (_E1 * k1[i] + _E3 * k3[i] + _E4 * k4[i] + _E5 * k5[i] + _E6 * k6[i] + _E7 * k7[i])
+                scale[i] = atol + max(abs(y[i]), abs(y_new[i])) * rtol
+            error_norm = _rms(error, scale)
+            if not error_norm < math.inf:  # a stage left the floats (NaN compares False)
+                return NON_FINITE, steps, rhs_calls
+            if error_norm < 1:
+                factor = 10.0 if error_norm == 0 else min(10.0, 0.9 * error_norm ** -0.2)
+                if rejected:
+                    factor = min(1.0, factor)
+                h_abs *= factor
+                break
+            h_abs *= max(0.2, 0.9 * error_norm ** -0.2)
+            rejected = True
+        steps += 1
+        # samples in (t, t_new] from the dense output
+        while next_sample < n_samples and t_samples[next_sample] <= t_new:
+            x = (t_samples[next_sample] - t) / h
+            x2 = x * x
+            x3 = x2 * x
+            x4 = x2 * x2
+            for m in range(7):
+                q[m] = _P[m, 0] * x + _P[m, 1] * x2 + _P[m, 2] * x3 + _P[m, 3] * x4
+            for j in range(n):
+                positions[next_sample, j] = y[j] + h * (
+                    q[0] * k1[j] + q[2] * k3[j] + q[3] * k4[j] + q[4] * k5[j] + q[5] * k6[j] + q[6] * k7[j]
+                )
+            next_sample += 1
+        for i in range(dim):
+            y[i] = y_new[i]
+            k1[i] = k7[i]  # first same as last
+        t = t_new
+        for i in range(dim):
+            if abs(y[i]) > max_abs_state:
+                return STATE_BOUND, steps, rhs_calls
+        if t >= t_end:
+            return SUCCESS, steps, rhs_calls
+        if steps >= max_steps or (steps % PACE_CHECK == 0 and steps * span > max_steps * (t - t0)):
+            return MAX_STEPS, steps, rhs_calls
+        if abs(h) < min_step:
+            return STEP_COLLAPSE, steps, rhs_calls
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def measure(t_samples, positions, robust, transient_start, amplitude_threshold, window_start, omega, amplitude):
+    """Observed frequencies and amplitudes into ``omega`` and ``amplitude`` (see crystalbox.frequency)."""
+    n_samples, n = positions.shape
+    for j in range(n):
+        low = math.inf
+        high = -math.inf
+        for k in range(window_start, n_samples):
+            low = min(low, positions[k, j])
+            high = max(high, positions[k, j])
+        amplitude[j] = 0.5 * (high - low)
+        start = transient_start if robust else 0
+        mean = 0.0
+        low = math.inf
+        high = -math.inf
+        for k in range(start, n_samples):
+            mean += positions[k, j]
+            low = min(low, positions[k, j])
+            high = max(high, positions[k, j])
+        mean /= n_samples - start
+        if robust and 0.5 * (high - low) < amplitude_threshold:
+            omega[j] = math.nan
+            continue
+        count = 0
+        first = 0.0
+        last = 0.0
+        previous = positions[start, j] - mean
+        for k in range(start + 1, n_samples):
+            current = positions[k, j] - mean
+            if (previous > 0.0) != (current > 0.0):
+                if robust:
+                    crossing = t_samples[k - 1] - previous * (t_samples[k] - t_samples[k - 1]) / (current - previous)
+                    if count == 0:
+                        first = crossing
+                    last = crossing
+                count += 1
+            previous = current
+        if not robust:
+            omega[j] = math.pi * count / (t_samples[n_samples - 1] - t_samples[0])
+        elif count >= 3:
+            omega[j] = math.pi * (count - 1) / (last - first)
+        else:
+            omega[j] = math.nan
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def evaluate_batch(
+    y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+    n, linear, alpha, alpha_beta, actuator,
+    ops, args, program_offsets, constants, constant_offsets,
+    robust, transient_start, amplitude_threshold, window_start,
+    status, steps, rhs_calls, omega, amplitude,
+):
+    """Integrate and measure candidates one after another, in one call.
+
+    Candidate b's program is ``ops[program_offsets[b]:program_offsets[b + 1]]`` (and
+    ``args``), its constants ``constants[constant_offsets[b]:constant_offsets[b + 1]]``.
+    Results go into the per-candidate output arrays.
+    """
+    positions = np.empty((t_samples.shape[0], n))
+    for b in range(program_offsets.shape[0] - 1):
+        p0, p1 = program_offsets[b], program_offsets[b + 1]
+        c0, c1 = constant_offsets[b], constant_offsets[b + 1]
+        code, taken, calls = integrate(
+            y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+            n, linear, alpha, alpha_beta, actuator, ops[p0:p1], args[p0:p1], constants[c0:c1], positions,
+        )
+        status[b] = code
+        steps[b] = taken
+        rhs_calls[b] = calls
+        if code == SUCCESS:
+            measure(t_samples, positions, robust, transient_start, amplitude_threshold, window_start,
+                    omega[b], amplitude[b])
+        else:
+            for j in range(n):
+                omega[b, j] = math.nan
+                amplitude[b, j] = math.nan
