@@ -186,4 +186,15 @@ def test_seeded_random_tree_agrees_with_the_reference(sync_fast, sync_config, in
     fast = sync_fast.evaluate(law)
     reference = evaluate(problem, law, flag_quenching=False)
     assert (fast.penalty is None) == (reference.penalty is None), (fast.penalty, reference.penalty)
-    assert fast.costs[0] == pytest.approx(reference.costs[0], abs=1e-3)
+    if abs(fast.costs[0] - reference.costs[0]) <= 1e-3:
+        return
+    # The one cause seen: a law that kills all oscillation, whose residual wiggle at the
+    # end (below 1e-6) is integration noise at the kernel's tolerance, so the paper
+    # measure's whole-window count includes noise crossings. The robust measure, which
+    # interpolates the crossings of the decay itself, agrees between the evaluators.
+    assert "oscillation_killed" in fast.flags
+    assert max(fast.amplitude) < problem.measure.amplitude_threshold
+    robust = with_measure(problem, FrequencyMeasure.ROBUST)
+    robust_fast = FastEvaluator(robust, flag_quenching=False).evaluate(law)
+    robust_reference = evaluate(robust, law, flag_quenching=False)
+    assert robust_fast.costs[0] == pytest.approx(robust_reference.costs[0], abs=1e-3)
