@@ -44,7 +44,7 @@ import enum
 import logging
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import sympy
@@ -52,7 +52,7 @@ import sympy
 from crystalbox import ControlLaw, ExpressionError, Problem
 from crystalbox.expression import symbol
 
-from .numeric import evaluate_expressions
+from .numeric import Program, compile_expressions
 from .symbolic import PreparedLaw, prepare_law, sensor_symbols
 
 logger = logging.getLogger(__name__)
@@ -149,6 +149,11 @@ def forcing_terms(problem: Problem, law_expression: sympy.Expr) -> tuple[sympy.E
     return tuple(terms)
 
 
+def _expand(expression: sympy.Expr) -> sympy.Expr:
+    # power_exp=False keeps a law's gain exp(exp(k) + cos(k)) in one piece.
+    return sympy.expand(expression, power_exp=False)
+
+
 def _double_factorial(n: int) -> int:
     return 1 if n <= 0 else n * _double_factorial(n - 2)
 
@@ -162,7 +167,7 @@ def trig_monomial_mean(p: int, q: int) -> sympy.Rational:
 
 def polynomial_mean(expression: sympy.Expr) -> sympy.Expr:
     """Exact fast-phase mean of a polynomial in ``C_tau = cos τ`` and ``S_tau = sin τ``."""
-    poly = sympy.Poly(sympy.expand(expression), _COS, _SIN)
+    poly = sympy.Poly(_expand(expression), _COS, _SIN)
     return sympy.Add(*(coeff * trig_monomial_mean(p, q) for (p, q), coeff in poly.terms()))
 
 
@@ -208,6 +213,20 @@ class AveragedSystem:
     frequency_shift_expression: sympy.Expr
     origin_linearisation: tuple[tuple[sympy.Expr, ...], ...]
     quadrature_nodes: int = 0
+    _programs: tuple[Program, ...] = field(init=False, repr=False, compare=False)
+    _symbols: dict[str, sympy.Symbol] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # Compiled once: the tapes are what every vector-field call runs.
+        programs = (
+            compile_expressions(self.right_hand_sides),
+            compile_expressions([e for row in self.jacobian_entries for e in row]),
+            compile_expressions([self.frequency_shift_expression]),
+            compile_expressions([e for row in self.origin_linearisation for e in row]),
+        )
+        object.__setattr__(self, "_programs", programs)
+        names = self.parameter_names + self.state_names
+        object.__setattr__(self, "_symbols", {name: symbol(name) for name in names})
 
     @property
     def dimension(self) -> int:
@@ -229,17 +248,18 @@ class AveragedSystem:
             if unknown:
                 raise ValueError(f"unknown parameter(s) {', '.join(unknown)}; known: {', '.join(values)}")
             values.update({name: float(v) for name, v in parameters.items()})
-        env = {symbol(name): value for name, value in values.items()}
-        env.update({symbol(name): float(value) for name, value in zip(self.state_names, state)})
+        symbols = self._symbols
+        env = {symbols[name]: value for name, value in values.items()}
+        env.update({symbols[name]: value for name, value in zip(self.state_names, state.tolist())})
         if self.method is AveragingMethod.NUMERICAL:
             m = nodes or self.quadrature_nodes
             env[_TAU] = 2.0 * np.pi * np.arange(m) / m
         return env
 
-    def _evaluate(self, expressions: Sequence[sympy.Expr], env: dict) -> np.ndarray:
+    def _evaluate(self, program: Program, env: dict) -> np.ndarray:
         # Division by a zero amplitude is the polar singularity, reported as NaN rows.
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            raw = evaluate_expressions(expressions, env)
+            raw = program.run(env)
             if self.method is AveragingMethod.NUMERICAL:
                 m = len(env[_TAU])
                 raw = [np.broadcast_to(r, (m,)).mean() for r in raw]
@@ -261,26 +281,24 @@ class AveragedSystem:
         nodes
             Numerical path only: quadrature nodes instead of :attr:`quadrature_nodes`.
         """
-        return self._evaluate(self.right_hand_sides, self._values(state, parameters, nodes))
+        return self._evaluate(self._programs[0], self._values(state, parameters, nodes))
 
     def jacobian(
         self, state: np.ndarray, parameters: Mapping[str, float] | None = None, *, nodes: int | None = None
     ) -> np.ndarray:
         """∂(vector field)/∂(state), shape (2N−1, 2N−1), analytic (sympy derivatives)."""
-        flat = [e for row in self.jacobian_entries for e in row]
-        values = self._evaluate(flat, self._values(state, parameters, nodes))
+        values = self._evaluate(self._programs[1], self._values(state, parameters, nodes))
         return values.reshape(self.dimension, self.dimension)
 
     def frequency_shift(self, state: np.ndarray, parameters: Mapping[str, float] | None = None) -> float:
         """θ̇_0 at ``state``: a locked state's frequency is ``omega_ref + θ̇_0``."""
-        return float(self._evaluate([self.frequency_shift_expression], self._values(state, parameters, None))[0])
+        return float(self._evaluate(self._programs[2], self._values(state, parameters, None))[0])
 
     def origin_matrix(self, parameters: Mapping[str, float] | None = None) -> np.ndarray:
         """:attr:`origin_linearisation` evaluated, shape (2N, 2N)."""
-        flat = [e for row in self.origin_linearisation for e in row]
         env = self._values(np.ones(self.dimension), parameters, None)
         n = 2 * self.size
-        return self._evaluate(flat, env).reshape(n, n)
+        return self._evaluate(self._programs[3], env).reshape(n, n)
 
     def singular_oscillators(self, state: np.ndarray) -> tuple[int, ...]:
         """Oscillators whose amplitude is at most :data:`AMPLITUDE_FLOOR` (phase undefined)."""
@@ -329,14 +347,14 @@ def _tidy(expression: sympy.Expr, states: Sequence[sympy.Symbol]) -> sympy.Expr:
     like the textbook forms: ``R0 (α0 − c2 − k)/2 − α0 β0 R0³/8 + c2 R1 cos ψ1 / 2``.
     ``trigsimp`` first merges ``cos ψ_m cos ψ_j + sin ψ_m sin ψ_j`` into ``cos(ψ_m − ψ_j)``.
     """
-    expression = sympy.expand(expression)
+    expression = _expand(expression)
     phases = [s for s in states if s.name.startswith("psi")]
     # Expanding cos(τ + ψ) leaves sin²ψ + cos²ψ; reduce every sin² to 1 − cos² so that
     # equal terms meet and cancel.
     for psi in phases:
-        expression = sympy.expand(expression.subs(sympy.sin(psi) ** 2, 1 - sympy.cos(psi) ** 2))
+        expression = _expand(expression.subs(sympy.sin(psi) ** 2, 1 - sympy.cos(psi) ** 2))
     if len(phases) > 1 and expression.atoms(sympy.sin, sympy.cos):
-        expression = sympy.expand(sympy.trigsimp(expression))
+        expression = _expand(sympy.trigsimp(expression))
     groups: dict[sympy.Expr, sympy.Expr] = {}
     for term in sympy.Add.make_args(expression):
         coefficient, dependent = term.as_independent(*states, as_Add=False)
@@ -482,8 +500,6 @@ def probe_states(system: AveragedSystem, problem: Problem) -> list[np.ndarray]:
 def _with_converged_quadrature(
     system: AveragedSystem, problem: Problem, tolerance: float, max_nodes: int
 ) -> AveragedSystem:
-    from dataclasses import replace
-
     probes = probe_states(system, problem)
 
     def sample(nodes: int) -> np.ndarray:

@@ -175,7 +175,7 @@ def newton(system: AveragedSystem, start: np.ndarray, settings: EquilibriumSetti
             return state, NewtonStatus.AMPLITUDE_COLLAPSE
         residual = float(np.max(np.abs(value)))
         if residual < settings.tolerance:
-            return state, NewtonStatus.CONVERGED
+            return _polish(system, state, value), NewtonStatus.CONVERGED
         jacobian = system.jacobian(state)
         if not np.all(np.isfinite(jacobian)):
             return state, NewtonStatus.SINGULAR_JACOBIAN
@@ -199,6 +199,23 @@ def newton(system: AveragedSystem, start: np.ndarray, settings: EquilibriumSetti
             return state, NewtonStatus.AMPLITUDE_COLLAPSE
     residual = float(np.max(np.abs(value)))
     return state, (NewtonStatus.CONVERGED if residual < settings.tolerance else NewtonStatus.MAX_ITERATIONS)
+
+
+def _polish(system: AveragedSystem, state: np.ndarray, value: np.ndarray) -> np.ndarray:
+    # Two more full steps once the residual is small: near a fold or pitchfork the
+    # Jacobian is nearly singular and a residual of 1e-11 still leaves the state off by
+    # 1e-11 / |eigenvalue|; quadratic convergence removes that almost for free.
+    for _ in range(2):
+        try:
+            step = np.linalg.solve(system.jacobian(state), -value)
+        except np.linalg.LinAlgError:
+            break
+        trial = state + step
+        trial_value = system.vector_field(trial)
+        if not (np.all(np.isfinite(trial_value)) and np.max(np.abs(trial_value)) <= np.max(np.abs(value))):
+            break
+        state, value = trial, trial_value
+    return state
 
 
 def classify(eigenvalues: np.ndarray, tolerance: float) -> Stability:
@@ -340,7 +357,7 @@ def find_equilibria(
 
     def add(state: np.ndarray) -> None:
         state = normalise(state, size)
-        if np.any(state[:size] <= settings.amplitude_threshold * 1e-3):
+        if np.any(state[:size] <= settings.amplitude_threshold):
             return
         if not any(_same(state, other, size) for other in found):
             found.append(state)

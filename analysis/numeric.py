@@ -8,20 +8,121 @@ equations of a control law built from {+, −, ·, sin, cos, exp} can contain ar
 real numbers (including ``pi`` and ``E``). Anything else raises
 :class:`~crystalbox.errors.ExpressionError` naming the node.
 
-Shared subtrees are evaluated once per call (a cache keyed on the sympy node), which
-matters for Jacobians: the derivative expressions repeat large parts of the integrand.
+The expressions are first flattened into a :class:`Program`, a tape of numpy operations
+in which shared subtrees appear once (Jacobian entries repeat large parts of the
+integrand); running the tape touches no sympy object, so it is cheap enough for the
+thousands of right-hand-side calls of an integration.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import sympy
 
 from crystalbox import ExpressionError
 
-_FUNCTIONS = {sympy.sin: np.sin, sympy.cos: np.cos, sympy.exp: np.exp}
+@dataclass(frozen=True, slots=True, eq=False)
+class Program:
+    """Expressions flattened into a tape of numpy operations, evaluated without sympy.
+
+    ``inputs`` are the free symbols in slot order; ``instructions`` are
+    ``(operation, argument slots, exponent)`` in topological order, each writing the next
+    slot; ``outputs`` are the slots of the expressions. Walking the sympy tree once at
+    compile time and only the tape afterwards makes an evaluation a few microseconds per
+    node instead of the cost of hashing sympy objects.
+    """
+
+    inputs: tuple[sympy.Symbol, ...]
+    constants: tuple[float, ...]
+    instructions: tuple[tuple[str, tuple[int, ...], int | float | None], ...]
+    outputs: tuple[int, ...]
+
+    def run(self, values: Mapping[sympy.Symbol, float | np.ndarray]) -> list[np.ndarray]:
+        """Evaluate on a value (float or array) for every input symbol."""
+        slots: list[object] = []
+        for s in self.inputs:
+            if s not in values:
+                raise ExpressionError(f"no value for the symbol {s.name!r}")
+            # numpy values, not Python floats: 0.0 ** -1 must give inf (reported as a
+            # singular row by the caller), not raise ZeroDivisionError.
+            slots.append(np.asarray(values[s], dtype=float))
+        slots.extend(np.float64(c) for c in self.constants)
+        for operation, args, exponent in self.instructions:
+            if operation == "add":
+                result = slots[args[0]]
+                for a in args[1:]:
+                    result = result + slots[a]
+            elif operation == "mul":
+                result = slots[args[0]]
+                for a in args[1:]:
+                    result = result * slots[a]
+            elif operation == "pow":
+                result = np.power(slots[args[0]], exponent)
+            else:
+                result = _NUMPY[operation](slots[args[0]])
+            slots.append(result)
+        return [np.asarray(slots[i], dtype=float) for i in self.outputs]
+
+
+_NUMPY = {"sin": np.sin, "cos": np.cos, "exp": np.exp}
+_NAMES = {sympy.sin: "sin", sympy.cos: "cos", sympy.exp: "exp"}
+
+
+def compile_expressions(expressions: Sequence[sympy.Expr]) -> Program:
+    """Flatten expressions into a :class:`Program` (shared subtrees appear once).
+
+    Raises
+    ------
+    ExpressionError
+        On an unsupported node type or a non-real number.
+    """
+    inputs = sorted({s for e in expressions for s in e.free_symbols}, key=lambda s: s.name)
+    numbers: list[sympy.Basic] = []
+    nodes: list[sympy.Basic] = []
+    seen: set[sympy.Basic] = set(inputs)
+    for expression in expressions:
+        stack: list[tuple[sympy.Basic, bool]] = [(expression, False)]
+        while stack:
+            current, expanded = stack.pop()
+            if current in seen and not expanded:
+                continue
+            if current.is_Number or current.is_NumberSymbol:
+                if not current.is_real:
+                    raise ExpressionError(f"cannot evaluate the non-real number {current}")
+                seen.add(current)
+                numbers.append(current)
+                continue
+            if not expanded:
+                _check_supported(current)
+                stack.append((current, True))
+                stack.extend((arg, False) for arg in current.args if arg not in seen)
+                continue
+            if current not in seen:
+                seen.add(current)
+                nodes.append(current)
+    slot = {s: i for i, s in enumerate(inputs)}
+    slot.update({n: len(inputs) + i for i, n in enumerate(numbers)})
+    instructions = []
+    for node in nodes:
+        slot[node] = len(slot)
+        if node.is_Add:
+            instructions.append(("add", tuple(slot[a] for a in node.args), None))
+        elif node.is_Mul:
+            instructions.append(("mul", tuple(slot[a] for a in node.args), None))
+        elif node.is_Pow:
+            exponent = int(node.exp) if node.exp.is_Integer else float(node.exp)
+            instructions.append(("pow", (slot[node.base],), exponent))
+        else:
+            instructions.append((_NAMES[node.func], (slot[node.args[0]],), None))
+    return Program(
+        inputs=tuple(inputs),
+        constants=tuple(float(n) for n in numbers),
+        instructions=tuple(instructions),
+        outputs=tuple(slot[e] for e in expressions),
+    )
 
 
 def evaluate_expressions(
@@ -46,62 +147,19 @@ def evaluate_expressions(
     ExpressionError
         On an unsupported node type, a symbol without a value, or a non-real number.
     """
-    cache: dict[sympy.Basic, np.ndarray] = {}
-    return [np.asarray(_walk(expression, values, cache), dtype=float) for expression in expressions]
-
-
-def _walk(node: sympy.Basic, values: Mapping[sympy.Symbol, object], cache: dict) -> object:
-    # Iterative post-order walk: the derivative trees of deep laws can be deeper than
-    # Python's recursion limit would like.
-    stack: list[tuple[sympy.Basic, bool]] = [(node, False)]
-    while stack:
-        current, expanded = stack.pop()
-        if current in cache:
-            continue
-        if current.is_Symbol:
-            if current not in values:
-                raise ExpressionError(f"no value for the symbol {current.name!r}")
-            # numpy scalars, not Python floats: 0.0 ** -1 must give inf (reported as a
-            # singular row by the caller), not raise ZeroDivisionError.
-            cache[current] = np.asarray(values[current], dtype=float)
-            continue
-        if current.is_Number or current.is_NumberSymbol:
-            if not current.is_real:
-                raise ExpressionError(f"cannot evaluate the non-real number {current}")
-            cache[current] = np.float64(float(current))
-            continue
-        if not expanded:
-            _check_supported(current)
-            stack.append((current, True))
-            stack.extend((arg, False) for arg in current.args if arg not in cache)
-            continue
-        args = [cache[arg] for arg in current.args]
-        if current.is_Add:
-            result = args[0]
-            for arg in args[1:]:
-                result = result + arg
-        elif current.is_Mul:
-            result = args[0]
-            for arg in args[1:]:
-                result = result * arg
-        elif current.is_Pow:
-            base, exponent = args
-            integer = current.exp.is_Integer
-            result = base ** int(current.exp) if integer else np.power(base, exponent)
-        else:
-            result = _FUNCTIONS[current.func](args[0])
-        cache[current] = result
-    return cache[node]
+    return compile_expressions(expressions).run(values)
 
 
 def _check_supported(node: sympy.Basic) -> None:
+    if node.is_Symbol:
+        return
     if node.is_Add or node.is_Mul:
         return
     if node.is_Pow:
         if not node.exp.is_Number or not node.exp.is_real:
             raise ExpressionError(f"cannot evaluate {node}: only numeric real exponents are supported")
         return
-    if node.func in _FUNCTIONS and len(node.args) == 1:
+    if node.func in _NAMES and len(node.args) == 1:
         return
     raise ExpressionError(
         f"cannot evaluate the sympy node {type(node).__name__} in {str(node)[:80]!r}: "

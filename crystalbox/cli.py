@@ -4,8 +4,13 @@ Sub-commands
 ------------
 ``evaluate CONFIG LAW ...``
     Score control laws on a problem with the workers' compiled kernel (or
-    ``--evaluator reference``) and print a table (or ``--json``). ``0`` is the uncontrolled system; put ``--`` before laws that begin
-    with ``-``.
+    ``--evaluator reference``) and print a table (or ``--json``). ``0`` is the
+    uncontrolled system; put ``--`` before laws that begin with ``-``.
+``analyze --law LAW --problem CONFIG``
+    The law's averaged amplitude/phase equations, their equilibria and stability, and
+    a synchronisation prediction (``--set NAME=VALUE`` overrides model parameters).
+``validate --law LAW --problem CONFIG --point NAME=VALUE,...``
+    The averaged prediction against a full simulation at each point.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import sys
 import time
 from collections.abc import Sequence
 
+from analysis import analyze, validate
 from workers.fast import FastEvaluator, warm_up
 
 from . import __version__
@@ -68,7 +74,77 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ev.add_argument("--json", action="store_true", help="print one JSON array instead of a table")
     ev.set_defaults(handler=_evaluate_command)
+
+    an = commands.add_parser(
+        "analyze",
+        help="averaged equations, equilibria and stability of a law",
+        description="Fold and classify a control law, derive the averaged amplitude/phase equations of the "
+        "controlled network, find their equilibria and stability, and predict synchronisation.",
+    )
+    _law_arguments(an)
+    an.add_argument(
+        "--set", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE", dest="overrides",
+        help="override a model parameter: c (the coupling), c1, c2, alpha, beta, omega<j>, alpha<j>, beta<j>",
+    )
+    an.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    an.set_defaults(handler=_analyze_command)
+
+    va = commands.add_parser(
+        "validate",
+        help="compare the averaged prediction with full simulations",
+        description="At each --point (model parameters overridden by name) compare the averaged system's "
+        "prediction (synchronised or not, stationary amplitudes) with a reference simulation of the full "
+        "oscillators.",
+    )
+    _law_arguments(va)
+    va.add_argument(
+        "--point", action="append", type=_point, default=[], metavar="NAME=VALUE[,NAME=VALUE...]",
+        help="one parameter point; repeatable (default: the problem as given)",
+    )
+    va.set_defaults(handler=_validate_command)
     return parser
+
+
+def _law_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--law", required=True, help="formula, e.g. '-k*xdot0' (write --law=-k*xdot0)")
+    parser.add_argument("--problem", required=True, help="problem configuration (TOML)")
+    parser.add_argument(
+        "--const", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE",
+        help="value of a constant (default 1.0); repeatable",
+    )
+
+
+def _point(text: str) -> dict[str, float]:
+    if not text.strip():
+        return {}
+    return dict(_constant_assignment(part) for part in text.split(","))
+
+
+def _law_and_problem(args: argparse.Namespace):
+    config = load_config(args.problem)
+    problem = config.problem
+    constants = dict(args.const)
+    for name in constants:
+        if name not in problem.primitives.constants:
+            raise ExpressionError(f"--const {name}=...: no constant {name!r} (constants: "
+                                  f"{', '.join(problem.primitives.constants) or 'none'})")
+    law = parse_infix(args.law, problem.primitives, constants, limits=problem.limits,
+                      default_constant=config.gp.initial_constant)
+    return problem, law
+
+
+def _analyze_command(args: argparse.Namespace) -> int:
+    problem, law = _law_and_problem(args)
+    result = analyze(problem, law, dict(args.overrides))
+    print(json.dumps(result.to_json(), indent=1) if args.json else result.format_text())
+    return 0
+
+
+def _validate_command(args: argparse.Namespace) -> int:
+    problem, law = _law_and_problem(args)
+    report = validate(problem, law, args.point or [{}])
+    print(report.format_text())
+    return 0
 
 
 def _finite_or_none(value: float) -> float | None:
@@ -179,6 +255,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("crystalbox: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader (| head) went away: nothing left to say
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

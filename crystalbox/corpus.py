@@ -36,18 +36,31 @@ def table_laws(primitives: Primitives) -> list[ControlLaw]:
 
 
 def random_laws(
-    primitives: Primitives, count: int, seed: int, *, min_height: int = 1, max_height: int = 4
+    primitives: Primitives,
+    count: int,
+    seed: int,
+    *,
+    min_height: int = 1,
+    max_height: int = 4,
+    distinct: bool = False,
 ) -> list[ControlLaw]:
     """``count`` trees from DEAP's ``genHalfAndHalf`` (the paper's initialiser), k = 1.
 
-    DEAP draws from the global :mod:`random` module; its state is saved and restored, so
-    callers' randomness is untouched and the corpus depends on ``seed`` alone.
+    With ``distinct``, repeated trees are skipped until ``count`` different ones are
+    drawn (an initial population repeats small trees such as ``-k`` often). DEAP draws
+    from the global :mod:`random` module; its state is saved and restored, so callers'
+    randomness is untouched and the corpus depends on ``seed`` alone.
     """
     pset = deap_primitive_set(primitives)
     saved = random.getstate()
     random.seed(seed)
+    laws: list[ControlLaw] = []
     try:
-        trees = [gp.PrimitiveTree(gp.genHalfAndHalf(pset, min_=min_height, max_=max_height)) for _ in range(count)]
+        while len(laws) < count:
+            tree = gp.PrimitiveTree(gp.genHalfAndHalf(pset, min_=min_height, max_=max_height))
+            law = law_from_deap(tree, primitives)
+            if not (distinct and law in laws):
+                laws.append(law)
     finally:
         random.setstate(saved)
-    return [law_from_deap(tree, primitives) for tree in trees]
+    return laws

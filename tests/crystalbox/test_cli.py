@@ -90,3 +90,33 @@ def test_bad_config_key_exits_2(tmp_path):
     result = run("evaluate", str(bad), "xdot0")
     assert result.returncode == 2
     assert "oscillators.alpha must be >= 0, got -0.1" in result.stderr
+
+
+def test_analyze_json_has_the_documented_keys():
+    result = run("analyze", "--law=-k*xdot0", "--problem", "examples/desync.toml", "--const", "k=0.05", "--json")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert set(report) == {"law", "simplified", "equations", "state_names", "equilibria", "synchronised"}
+    assert report["law"] == "-k*xdot0" and report["simplified"] == "-0.05*xdot0"
+    assert report["state_names"] == ["R0", "R1", "psi1"] and len(report["equations"]) == 3
+    assert report["synchronised"] is True  # k = 0.05 damps oscillator 0, which locks to oscillator 1
+    stable = [e for e in report["equilibria"] if e["stable"]]
+    assert stable and all(set(e) == {"state", "eigenvalues", "stable"} for e in report["equilibria"])
+    assert all(re < 0 for re, _ in stable[0]["eigenvalues"])
+
+
+def test_analyze_overrides_and_errors():
+    locked = run("analyze", "--law", "0", "--problem", "examples/sync.toml", "--set", "c=0.05", "--json")
+    drifting = run("analyze", "--law", "0", "--problem", "examples/sync.toml", "--json")
+    assert json.loads(locked.stdout)["synchronised"] is True  # c = 0.05 > detuning 0.04
+    assert json.loads(drifting.stdout)["synchronised"] is False
+    text = run("analyze", "--law", "0", "--problem", "examples/sync.toml")
+    assert "not synchronised" in text.stdout and "dR0/dt" in text.stdout
+    bad = run("analyze", "--law", "0", "--problem", "examples/sync.toml", "--set", "q=1")
+    assert bad.returncode == 2 and "unknown model parameter 'q'" in bad.stderr
+
+
+def test_validate_compares_with_a_full_simulation():
+    result = run("validate", "--law", "0", "--problem", "examples/desync.toml", "--point", "c=0.022")
+    assert result.returncode == 0, result.stderr
+    assert "sync agreement 100%" in result.stdout and "sync True /True" in result.stdout

@@ -172,18 +172,35 @@ def test_robust_measure_matches_the_reference_one(desync_config):
 
 
 # A seeded subset of the agreement study (benchmarks/agreement.py runs the whole corpus
-# against the reference at rtol 1e-10). One test per tree, so that pytest-xdist spreads
-# the reference simulations (10-30 s each) over the cores.
-AGREEMENT_SUBSET = random_laws(Primitives(), 40, seed=40)
+# over the full 2000-period window against the reference at rtol 1e-10). To keep CI
+# within its budget the subset runs 1000 periods at the preset's sample step: one zero
+# crossing is then worth pi/T = 6.9e-4, still inside the 1e-3 tolerance. One test per
+# tree, so that pytest-xdist spreads the reference simulations over the cores.
+AGREEMENT_SUBSET = random_laws(Primitives(), 40, seed=40, distinct=True)
+
+
+@pytest.fixture(scope="module")
+def half_window(sync_config) -> Problem:
+    problem = sync_config.problem
+    simulation = problem.simulation
+    return replace(
+        problem,
+        simulation=replace(simulation, t_end=simulation.t_end / 2, n_samples=(simulation.n_samples + 1) // 2),
+    )
+
+
+@pytest.fixture(scope="module")
+def half_window_fast(half_window) -> FastEvaluator:
+    return FastEvaluator(half_window)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("index", range(len(AGREEMENT_SUBSET)), ids=lambda i: str(AGREEMENT_SUBSET[i]))
-def test_seeded_random_tree_agrees_with_the_reference(sync_fast, sync_config, index):
-    problem = sync_config.problem
+def test_seeded_random_tree_agrees_with_the_reference(half_window_fast, half_window, index):
+    problem = half_window
     assert problem.primitives == Primitives()
     law = AGREEMENT_SUBSET[index]
-    fast = sync_fast.evaluate(law)
+    fast = half_window_fast.evaluate(law)
     reference = evaluate(problem, law, flag_quenching=False)
     assert (fast.penalty is None) == (reference.penalty is None), (fast.penalty, reference.penalty)
     if abs(fast.costs[0] - reference.costs[0]) <= 1e-3:

@@ -1,0 +1,181 @@
+"""``analyze``: from a found control law to its averaged equations, equilibria and sync verdict.
+
+This is the pure function behind ``crystalbox analyze --law ... --problem ...
+[--const k=0.03] [--set c=0.022] [--json]``: the command parses its arguments, loads the
+problem, builds the law with :func:`crystalbox.parse_infix` and the overrides mapping,
+calls :func:`analyze` and prints :meth:`Analysis.format_text` or
+``json.dumps(Analysis.to_json())``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from crystalbox import ControlLaw, Problem, to_infix
+
+from .averaging import AveragedSystem, AveragingMethod, average, reduced_trajectory_start
+from .equilibria import EquilibriumSearch, EquilibriumSettings, find_equilibria, is_synchronised
+from .overrides import apply_overrides
+from .symbolic import PreparedLaw, prepare_law
+
+logger = logging.getLogger(__name__)
+
+#: Above this ratio of the fastest linear slow rate to ω the averaging is only qualitative.
+VALIDITY_RATIO = 0.1
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Analysis:
+    """The analysis of one law on one (possibly overridden) problem.
+
+    Attributes
+    ----------
+    problem
+        The problem with the overrides applied.
+    prepared
+        The folded, simplified and classified law.
+    system
+        The averaged amplitude/phase system.
+    search
+        Its equilibria and their stability.
+    synchronised
+        A stable phase-locked state with all amplitudes non-zero exists.
+    warnings
+        Limits of validity met on the way (large gains, quadrature, collapses).
+    """
+
+    problem: Problem
+    prepared: PreparedLaw
+    system: AveragedSystem
+    search: EquilibriumSearch
+    synchronised: bool
+    warnings: tuple[str, ...]
+
+    @property
+    def law(self) -> ControlLaw:
+        return self.prepared.law
+
+    def to_json(self) -> dict:
+        """Plain JSON data: ``law, simplified, equations, state_names, equilibria, synchronised``.
+
+        ``equations`` is LaTeX (empty for a numerically averaged law); each equilibrium is
+        ``{"state": {name: value}, "eigenvalues": [[re, im], …], "stable": bool}`` and the
+        trivial state's phases are ``null`` (undefined).
+        """
+        return {
+            "law": to_infix(self.law),
+            "simplified": str(self.prepared.folded),
+            "equations": list(self.system.latex()),
+            "state_names": list(self.system.state_names),
+            "equilibria": [
+                {
+                    "state": dict(zip(self.system.state_names, e.state)),
+                    "eigenvalues": [[v.real, v.imag] for v in e.eigenvalues],
+                    "stable": e.stable,
+                }
+                for e in self.search.equilibria
+            ],
+            "synchronised": self.synchronised,
+        }
+
+    def format_text(self) -> str:
+        """A human-readable report: law, reduced equations, equilibria and stability."""
+        lines = [
+            f"law          {to_infix(self.law)}",
+            f"simplified   {self.prepared.folded}",
+            f"meaning      {self.prepared.description}",
+        ]
+        coefficients = self.prepared.coefficients
+        if coefficients is not None:
+            rows = "; ".join(" ".join(f"{v:+.4g}" for v in row) for row in coefficients.velocity)
+            hint = "  (the paper's [[a0, c0], [c1, a1]])" if self.problem.network.size == 2 else ""
+            lines.append(f"effective velocity coefficients D = [{rows}]{hint}")
+        parameters = ", ".join(f"{n} = {v:.6g}" for n, v in self.system.parameters.items())
+        lines.append(f"parameters   {parameters}")
+        lines.append(f"averaged equations ({self.system.method.value}, reference frequency omega_ref = mean omega_j):")
+        if self.system.method is AveragingMethod.SYMBOLIC:
+            for name, rhs in zip(self.system.state_names, self.system.right_hand_sides):
+                lines.append(f"  d{name}/dt = {rhs}")
+        else:
+            lines.append(
+                f"  (no closed form; trapezoid rule over the fast phase with {self.system.quadrature_nodes} nodes)"
+            )
+        lines.append("equilibria:")
+        for e in self.search.equilibria:
+            state = ", ".join(
+                f"{n} = {'undefined' if v is None else f'{v:.6g}'}" for n, v in zip(self.system.state_names, e.state)
+            )
+            growth = max(v.real for v in e.eigenvalues)
+            extra = "" if math.isnan(e.frequency) else f", frequency {e.frequency:.6g}"
+            label = "trivial (all amplitudes zero)" if e.trivial else state
+            lines.append(f"  {e.stability.value:<9} {label}; largest Re(eigenvalue) {growth:+.4g}{extra}")
+        for note in self.search.notes + self.warnings:
+            lines.append(f"note: {note}")
+        verdict = "synchronised (a stable phase-locked state exists)" if self.synchronised else "not synchronised"
+        lines.append(f"prediction   {verdict}")
+        return "\n".join(lines)
+
+
+def analyze(
+    problem: Problem,
+    law: ControlLaw,
+    overrides: Mapping[str, float] | None = None,
+    *,
+    method: AveragingMethod = AveragingMethod.AUTO,
+    settings: EquilibriumSettings = EquilibriumSettings(),
+) -> Analysis:
+    """Fold and classify a law, average the controlled network, find and classify equilibria.
+
+    Parameters
+    ----------
+    problem
+        The problem the law was found on.
+    law
+        The control law with its constant values (``--const k=0.03`` is
+        ``law.with_constants({"k": 0.03})``).
+    overrides
+        Model parameters by name (:func:`~analysis.overrides.apply_overrides`).
+    method
+        Averaging path; ``auto`` is symbolic for polynomial laws.
+    settings
+        Equilibrium search settings.
+
+    Returns
+    -------
+    Analysis
+
+    Raises
+    ------
+    crystalbox.ConfigError
+        On an unknown override name or a bad value.
+    crystalbox.ExpressionError
+        On a law the network cannot run (a sensor it does not have).
+    """
+    problem = apply_overrides(problem, overrides or {})
+    prepared = prepare_law(law, problem)
+    system = average(problem, prepared, method=method)
+    base = 2.0 / np.sqrt(np.asarray(problem.network.beta, dtype=float))
+    starts = (reduced_trajectory_start(problem), np.concatenate((base, np.zeros(problem.network.size - 1))))
+    search = find_equilibria(system, base, integration_starts=starts, settings=settings)
+    synchronised = is_synchronised(search, settings.amplitude_threshold)
+    warnings = []
+    omega = system.parameters.get("omega_ref", float(np.mean(problem.network.omega)))
+    fastest = float(np.max(np.abs(np.linalg.eigvals(system.origin_matrix()))))
+    if fastest > VALIDITY_RATIO * omega:
+        warnings.append(
+            f"the fastest linear slow rate is {fastest / omega:.3g} omega_ref: first-order averaging assumes "
+            "rates much smaller than the oscillation frequency, so treat these results as qualitative"
+        )
+    return Analysis(
+        problem=problem,
+        prepared=prepared,
+        system=system,
+        search=search,
+        synchronised=synchronised,
+        warnings=tuple(warnings),
+    )
