@@ -28,7 +28,7 @@ from analysis import analyze, validate
 from workers.fast import FastEvaluator, warm_up
 
 from . import __version__
-from .config import load_config
+from .config import ProblemConfig, load_config
 from .errors import CrystalboxError, ExpressionError
 from .evaluation import Evaluation, evaluate, uncontrolled_amplitudes, with_measure
 from .expression import parse_infix
@@ -64,10 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("config", help="problem configuration (TOML), e.g. examples/sync.toml")
     ev.add_argument("laws", nargs="+", metavar="LAW", help="formula, e.g. '-xdot0' or 'cos(xdot1)'")
     ev.add_argument("--measure", choices=[m.value for m in FrequencyMeasure], help="override measure.kind")
-    ev.add_argument(
-        "--const", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE",
-        help="value of a constant (default 1.0, the paper's initial guess); repeatable",
-    )
+    _const_argument(ev)
     ev.add_argument(
         "--evaluator", choices=["fast", "reference"], default="fast",
         help="the workers' compiled kernel (default) or the scipy reference (seconds per law)",
@@ -105,13 +102,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _const_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--const", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE",
+        help="value of a constant (default 1.0, the paper's initial guess); repeatable",
+    )
+
+
 def _law_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--law", required=True, help="formula, e.g. '-k*xdot0' (write --law=-k*xdot0)")
     parser.add_argument("--problem", required=True, help="problem configuration (TOML)")
-    parser.add_argument(
-        "--const", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE",
-        help="value of a constant (default 1.0); repeatable",
-    )
+    _const_argument(parser)
+
+
+def _parse_laws(formulas: Sequence[str], config: ProblemConfig, assignments: Sequence[tuple[str, float]]):
+    """Laws typed on the command line, with the --const values checked against the problem."""
+    problem = config.problem
+    constants = dict(assignments)
+    for name in constants:
+        if name not in problem.primitives.constants:
+            raise ExpressionError(f"--const {name}=...: no constant {name!r} (constants: "
+                                  f"{', '.join(problem.primitives.constants) or 'none'})")
+    return [
+        parse_infix(formula, problem.primitives, constants, limits=problem.limits,
+                    default_constant=config.gp.initial_constant)
+        for formula in formulas
+    ]
 
 
 def _point(text: str) -> dict[str, float]:
@@ -122,15 +138,8 @@ def _point(text: str) -> dict[str, float]:
 
 def _law_and_problem(args: argparse.Namespace):
     config = load_config(args.problem)
-    problem = config.problem
-    constants = dict(args.const)
-    for name in constants:
-        if name not in problem.primitives.constants:
-            raise ExpressionError(f"--const {name}=...: no constant {name!r} (constants: "
-                                  f"{', '.join(problem.primitives.constants) or 'none'})")
-    law = parse_infix(args.law, problem.primitives, constants, limits=problem.limits,
-                      default_constant=config.gp.initial_constant)
-    return problem, law
+    (law,) = _parse_laws([args.law], config, args.const)
+    return config.problem, law
 
 
 def _analyze_command(args: argparse.Namespace) -> int:
@@ -205,16 +214,7 @@ def _evaluate_command(args: argparse.Namespace) -> int:
     problem = config.problem
     if args.measure:
         problem = with_measure(problem, FrequencyMeasure(args.measure))
-    constants = dict(args.const)
-    for name in constants:
-        if name not in problem.primitives.constants:
-            raise ExpressionError(f"--const {name}=...: no constant {name!r} (constants: "
-                                  f"{', '.join(problem.primitives.constants) or 'none'})")
-    laws = [
-        parse_infix(formula, problem.primitives, constants, limits=problem.limits,
-                    default_constant=config.gp.initial_constant)
-        for formula in args.laws
-    ]
+    laws = _parse_laws(args.laws, config, args.const)
     # Compilation and the quenching yardstick (the uncontrolled system) are start-up,
     # outside the per-law timings.
     if args.evaluator == "fast":
