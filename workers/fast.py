@@ -15,7 +15,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from crystalbox import ControlLaw, Evaluation, FrequencyMeasure, IntegrationStatus, Problem, vector_field_coefficients
+from crystalbox import (
+    ControlLaw,
+    Evaluation,
+    FrequencyMeasure,
+    IntegrationStatus,
+    OscillatorNetwork,
+    Primitives,
+    Problem,
+    SimulationSettings,
+    vector_field_coefficients,
+)
 from crystalbox.evaluation import UNCONTROLLED, score_measurements
 from crystalbox.frequency import amplitude_window_start, transient_start
 from crystalbox.model import sensor_index
@@ -181,26 +191,15 @@ def warm_up() -> float:
     Workers call this at start so that the first candidate does not pay for compilation.
     """
     started = time.perf_counter()
+    single = OscillatorNetwork(
+        omega=(1.0,), alpha=(0.1,), beta=(1.0,), c1=0.0, c2=0.0, kappa=((0.0,),), epsilon=((0.0,),),
+        actuator=(1.0,), x_initial=(1.0,), xdot_initial=(0.0,),
+    )
     tiny = Problem(
-        name="warm-up",
-        network=_WARM_UP_NETWORK,
-        primitives=_WARM_UP_PRIMITIVES,
-        simulation=_WARM_UP_SIMULATION,
+        name="warm-up", network=single, primitives=Primitives(sensors=("xdot0",)),
+        simulation=SimulationSettings(t_end=1.0, n_samples=3),
     )
     FastEvaluator(tiny).evaluate(UNCONTROLLED)
     elapsed = time.perf_counter() - started
     logger.info("evaluation kernel ready in %.2f s", elapsed)
     return elapsed
-
-
-def _warm_up_problem_parts():
-    from crystalbox import OscillatorNetwork, Primitives, SimulationSettings
-
-    network = OscillatorNetwork(
-        omega=(1.0,), alpha=(0.1,), beta=(1.0,), c1=0.0, c2=0.0, kappa=((0.0,),), epsilon=((0.0,),),
-        actuator=(1.0,), x_initial=(1.0,), xdot_initial=(0.0,),
-    )
-    return network, Primitives(sensors=("xdot0",)), SimulationSettings(t_end=1.0, n_samples=3)
-
-
-_WARM_UP_NETWORK, _WARM_UP_PRIMITIVES, _WARM_UP_SIMULATION = _warm_up_problem_parts()

@@ -16,9 +16,9 @@ Measurement
     The frequency measures and amplitudes of :mod:`crystalbox.frequency`, computed on
     the samples inside the kernel; only the numbers leave it.
 Failure
-    Status codes equal to :class:`crystalbox.IntegrationStatus` members (see
-    :data:`STATUS_BY_CODE`): a non-finite state or control, a state beyond the bound, a
-    step size below the minimum, or a step count (or pace) beyond the budget.
+    Integer status codes, mapped onto :class:`crystalbox.IntegrationStatus` by
+    ``workers.fast.STATUS_BY_CODE``: a non-finite state or control, a state beyond the
+    bound, a step size below the minimum, or a step count (or pace) beyond the budget.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ STEP_COLLAPSE = 4
 PACE_CHECK = 1000  # as the reference: steps between checks of the projected step count
 
 # --- Dormand–Prince 5(4) tableau -------------------------------------------------------
-_C = np.array([0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0])
+# (The stage times c_i are not needed: the controlled network is autonomous.)
 _A = np.array(
     [
         [0.0, 0.0, 0.0, 0.0, 0.0],
@@ -76,7 +76,7 @@ _P = np.array(
         [0.0, 40617522 / 29380423, -110615467 / 29380423, 69997945 / 29380423],
     ]
 )
-for _table in (_C, _A, _B, _E, _P):
+for _table in (_A, _B, _E, _P):
     _table.setflags(write=False)
 
 
