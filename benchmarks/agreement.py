@@ -51,6 +51,12 @@ def main() -> None:
                 "law": str(law), "table": index < len(tables), "fast": fast.costs[0], "reference": reference.costs[0],
                 "fast_penalty": fast.penalty, "reference_penalty": reference.penalty, "flags": list(fast.flags),
             }
+            if reference.penalty == "max_steps" and fast.penalty is None:
+                # the step budget is tolerance-dependent: see whether a larger one settles it
+                generous = replace(problem, simulation=replace(problem.simulation, max_steps=10 * problem.simulation.max_steps))
+                rerun = _reference(generous, law, 1e-10, 1e-12)
+                record["reference_10x_steps"] = rerun.costs[0]
+                record["reference_10x_steps_penalty"] = rerun.penalty
             if reference.penalty is None and fast.penalty is None and abs(fast.costs[0] - reference.costs[0]) > 1e-3:
                 record["reference_rtol_1e-9"] = _reference(problem, law, 1e-9, 1e-11).costs[0]
                 record["reference_rtol_1e-11"] = _reference(problem, law, 1e-11, 1e-13).costs[0]
