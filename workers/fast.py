@@ -9,6 +9,7 @@ two evaluators differ only in how they integrate.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -46,43 +47,63 @@ STATUS_BY_CODE = {
 
 @dataclass(frozen=True, slots=True)
 class Program:
-    """A control law as the kernel runs it.
-
-    ``ops``/``args`` are in reversed prefix order; ``constants`` holds the named constants
-    first (``constant_slots`` maps their names to indices), then the literals.
-    """
+    """A control law as the kernel runs it: ``ops``/``args`` in reversed prefix order and
+    the table of constants that ``OP_CONST`` arguments index."""
 
     ops: np.ndarray
     args: np.ndarray
     constants: np.ndarray
-    constant_slots: Mapping[str, int]
+
+
+def _fold(name: str, values: list[float]) -> float:
+    """A function of constants, computed once as the kernel would compute it each call."""
+    try:
+        return float(FUNCTIONS[name].evaluate(*values))
+    except OverflowError:  # math.exp past e^709; the kernel's exp gives inf there
+        return math.inf
+    except ValueError:  # math.sin/cos of ±inf; the kernel gives NaN
+        return math.nan
 
 
 def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Program:
-    """Translate a law's tokens into a kernel program (no code generation, no eval)."""
+    """Translate a law's tokens into a kernel program (no code generation, no eval).
+
+    Subtrees without sensors (``exp(exp(k) + cos(k))``) are folded into one constant,
+    so the kernel does not recompute them at every right-hand-side call.
+    """
     values = law.constant_values
-    slots = {name: i for i, name in enumerate(sorted(values))}
-    constants = [values[name] for name in sorted(values)]
-    ops, args = [], []
+    constants: list[float] = []
+    # per subtree, in reversed prefix order: (its value if constant else None, its ops, its args)
+    stack: list[tuple[float | None, list[int], list[int]]] = []
     for token in reversed(law.tokens):
         if isinstance(token, float):
-            ops.append(kernel.OP_CONST)
-            args.append(len(constants))
-            constants.append(token)
+            stack.append((token, [], []))
+        elif token in values:
+            stack.append((values[token], [], []))
         elif token in FUNCTIONS:
-            ops.append(kernel.OPCODES[token])
-            args.append(0)
-        elif token in slots:
-            ops.append(kernel.OP_CONST)
-            args.append(slots[token])
+            children = [stack.pop() for _ in range(FUNCTIONS[token].arity)]  # first operand first
+            if all(value is not None for value, _, _ in children):
+                stack.append((_fold(token, [value for value, _, _ in children]), [], []))
+                continue
+            ops: list[int] = []
+            args: list[int] = []
+            for value, child_ops, child_args in reversed(children):  # the first operand ends on top
+                if value is not None:
+                    child_ops, child_args = [kernel.OP_CONST], [len(constants)]
+                    constants.append(value)
+                ops += child_ops
+                args += child_args
+            stack.append((None, ops + [kernel.OPCODES[token]], args + [0]))
         else:
-            ops.append(kernel.OP_SENSOR)
-            args.append(sensor_positions[token])
+            stack.append((None, [kernel.OP_SENSOR], [sensor_positions[token]]))
+    ((value, ops, args),) = stack
+    if value is not None:  # a constant law
+        ops, args = [kernel.OP_CONST], [len(constants)]
+        constants.append(value)
     return Program(
         ops=np.array(ops, dtype=np.int64),
         args=np.array(args, dtype=np.int64),
         constants=np.array(constants, dtype=np.float64),
-        constant_slots=slots,
     )
 
 
@@ -173,16 +194,8 @@ class FastEvaluator:
 
     def evaluate_constants(self, law: ControlLaw, values: Sequence[Mapping[str, float]]) -> list[Evaluation]:
         """Score one law at many constant values (for the constant optimiser), in one call."""
-        program = compile_program(law, self._positions)
-        variants = []
-        for assignment in values:
-            constants = program.constants.copy()
-            for name, value in assignment.items():
-                if name in program.constant_slots:
-                    constants[program.constant_slots[name]] = float(value)
-            variants.append(Program(program.ops, program.args, constants, program.constant_slots))
-        results = self._run(variants)
-        return [self._score(law.with_constants(a), r) for a, r in zip(values, results, strict=True)]
+        variants = [law.with_constants(assignment) for assignment in values]
+        return self.evaluate_many(variants)
 
 
 def warm_up() -> float:

@@ -65,6 +65,15 @@ def test_program_interpreter_computes_what_the_law_says(tokens, state, k):
         assert not math.isfinite(got) or abs(got) >= 1e300
 
 
+def test_constant_subtrees_are_folded_into_the_program():
+    law = parse_infix("-xdot0*exp(exp(k) + cos(k))", Primitives())
+    program = compile_program(law, POSITIONS)
+    assert program.ops.tolist() == [kernel.OP_CONST, kernel.OP_SENSOR, kernel.OP_NEG, kernel.OP_MUL]
+    assert program.constants.tolist() == [math.exp(math.exp(1.0) + math.cos(1.0))]
+    overflow = compile_program(parse_infix("exp(exp(exp(exp(k))))*xdot0", Primitives()), POSITIONS)
+    assert overflow.constants.tolist() == [math.inf]  # as the kernel's own exp would give
+
+
 @pytest.fixture(scope="module")
 def sync_fast(sync_config):
     return FastEvaluator(sync_config.problem)

@@ -1,0 +1,94 @@
+"""Key expressions of the evaluation bus, built here and nowhere else.
+
+Every key lives under ``[<namespace>/]crystalbox/``; a namespace lets several
+deployments share one router without seeing each other's workers.
+
+``crystalbox/eval/<worker>``
+    The queryable of one worker process: evaluation requests go here. Zenoh does not
+    load-balance a shared queryable, so each worker has its own and the dispatcher picks.
+``crystalbox/workers/<worker>``
+    The liveliness token of one worker process (declared after its queryable).
+``crystalbox/problem/<hash>``
+    The queryable, declared by whoever dispatches, that serves a problem by its content hash.
+"""
+
+from __future__ import annotations
+
+import re
+
+from .errors import ProtocolError
+
+_SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
+_HASH = re.compile(r"^[0-9a-f]{64}$")
+
+
+def _check(value: str, what: str) -> str:
+    if not isinstance(value, str) or not _SEGMENT.fullmatch(value):
+        raise ProtocolError(f"{what} must be 1-128 characters from [A-Za-z0-9_.-], got {value!r:.80}")
+    return value
+
+
+def check_namespace(namespace: str) -> str:
+    """A namespace: empty, or '/'-separated segments of [A-Za-z0-9_.-].
+
+    Raises
+    ------
+    ProtocolError
+        If it contains wildcards, empty segments or other characters.
+    """
+    if namespace == "":
+        return namespace
+    for segment in namespace.split("/"):
+        _check(segment, "a namespace segment")
+    return namespace
+
+
+def check_worker_id(worker: str) -> str:
+    """A worker id: one key segment of [A-Za-z0-9_.-]."""
+    return _check(worker, "a worker id")
+
+
+def check_problem_hash(problem_hash: str) -> str:
+    """A problem hash: 64 lower-case hex digits (sha256)."""
+    if not isinstance(problem_hash, str) or not _HASH.fullmatch(problem_hash):
+        raise ProtocolError(f"a problem hash must be 64 lower-case hex digits, got {problem_hash!r:.80}")
+    return problem_hash
+
+
+def _root(namespace: str) -> str:
+    check_namespace(namespace)
+    return f"{namespace}/crystalbox" if namespace else "crystalbox"
+
+
+def eval_key(worker: str, namespace: str = "") -> str:
+    """Where worker ``worker`` takes evaluation requests."""
+    return f"{_root(namespace)}/eval/{check_worker_id(worker)}"
+
+
+def worker_token_key(worker: str, namespace: str = "") -> str:
+    """The liveliness token of worker ``worker``."""
+    return f"{_root(namespace)}/workers/{check_worker_id(worker)}"
+
+
+def workers_selector(namespace: str = "") -> str:
+    """Matches the liveliness token of every worker in the namespace."""
+    return f"{_root(namespace)}/workers/*"
+
+
+def worker_from_token_key(key: str, namespace: str = "") -> str:
+    """The worker id in a liveliness key from :func:`worker_token_key`.
+
+    Raises
+    ------
+    ProtocolError
+        If ``key`` is not a worker token key of this namespace.
+    """
+    prefix = f"{_root(namespace)}/workers/"
+    if not key.startswith(prefix):
+        raise ProtocolError(f"{key!r:.120} is not a worker token key under {prefix!r}")
+    return check_worker_id(key[len(prefix):])
+
+
+def problem_key(problem_hash: str, namespace: str = "") -> str:
+    """Where the problem with content hash ``problem_hash`` is served."""
+    return f"{_root(namespace)}/problem/{check_problem_hash(problem_hash)}"

@@ -1,0 +1,115 @@
+"""End to end on loopback: an embedded router, the dispatcher here, workers as real processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+import pytest
+
+from crystalbox.corpus import random_laws
+from crystalbox.dispatch import Dispatcher, DispatchSettings
+from workers.fast import FastEvaluator
+
+WORKER_START_TIMEOUT = 45.0  # as in conftest: a cold numba cache compiles for ~7 s
+
+pytestmark = pytest.mark.slow
+
+BATCH_TIMEOUT = 60.0
+
+
+@pytest.fixture(scope="module")
+def laws(short_problem):
+    return random_laws(short_problem.primitives, 200, seed=20261212)
+
+
+@pytest.fixture(scope="module")
+def reference(short_problem, laws):
+    return FastEvaluator(short_problem).evaluate_many(laws)
+
+
+def test_two_workers_equal_the_in_process_evaluator(short_problem, laws, reference, bus, spawn_worker, same):
+    spawn_worker("w-a")
+    spawn_worker("w-b")
+    with Dispatcher(bus, short_problem) as dispatcher:
+        assert dispatcher.wait_for_workers(2, timeout=WORKER_START_TIMEOUT), "workers did not come up"
+        outcomes = dispatcher.evaluate_outcomes(laws, timeout=BATCH_TIMEOUT)
+    assert len(outcomes) == len(laws)
+    mismatches = [i for i, (o, r) in enumerate(zip(outcomes, reference)) if not same(o.evaluation, r)]
+    assert mismatches == []
+    assert {o.worker for o in outcomes} == {"w-a", "w-b"}
+    assert all(o.duration >= 0 for o in outcomes)
+
+
+def test_sigkilled_worker_mid_batch_loses_nothing(short_problem, laws, reference, bus, spawn_worker, same,
+                                                  log_event):
+    victim = spawn_worker("w-victim")
+    spawn_worker("w-survivor")
+    sends = {"w-victim": 0}
+    killed = threading.Event()
+
+    def on_send(worker: str, _count: int) -> None:
+        # Kill right after a request went to the victim: it is certainly in flight.
+        if worker == "w-victim" and not killed.is_set():
+            sends["w-victim"] += 1
+            if sends["w-victim"] == 5:
+                os.kill(victim.process.pid, signal.SIGKILL)
+                killed.set()
+
+    settings = DispatchSettings(batch_size=2, credits=2)
+    with log_event("crystalbox.dispatch", "lost") as lost, \
+            log_event("crystalbox.dispatch", "re-dispatching") as redispatch, \
+            Dispatcher(bus, short_problem, settings=settings, on_send=on_send) as dispatcher:
+        assert dispatcher.wait_for_workers(2, timeout=WORKER_START_TIMEOUT), "workers did not come up"
+        outcomes = dispatcher.evaluate_outcomes(laws, timeout=BATCH_TIMEOUT)
+        assert killed.is_set(), "the batch ended before the victim got five requests"
+        assert victim.process.wait(timeout=10) == -signal.SIGKILL
+
+        mismatches = [i for i, (o, r) in enumerate(zip(outcomes, reference)) if not same(o.evaluation, r)]
+        assert mismatches == []
+        assert lost.event.is_set() and "w-victim" in lost.messages[0]
+        assert redispatch.event.is_set()
+
+        # A worker started late receives work.
+        spawn_worker("w-late")
+        assert dispatcher.wait_for(lambda live: live == {"w-survivor", "w-late"}, timeout=WORKER_START_TIMEOUT)
+        again = dispatcher.evaluate_outcomes(laws[:40], timeout=BATCH_TIMEOUT)
+    assert all(same(o.evaluation, r) for o, r in zip(again, reference[:40]))
+    assert "w-late" in {o.worker for o in again}
+
+
+def test_no_worker_is_reported_then_a_late_worker_gets_the_batch(short_problem, laws, reference, bus,
+                                                                  spawn_worker, same, log_event):
+    settings = DispatchSettings(idle_warning=0.2)
+    result: dict = {}
+    with log_event("crystalbox.dispatch", "no worker connected") as idle, \
+            Dispatcher(bus, short_problem, settings=settings) as dispatcher:
+        def run() -> None:
+            try:
+                result["outcomes"] = dispatcher.evaluate_outcomes(laws[:30], timeout=BATCH_TIMEOUT)
+            except BaseException as error:  # reported by the assertion below
+                result["error"] = error
+
+        thread = threading.Thread(target=run, daemon=True)
+        thread.start()
+        try:
+            assert idle.event.wait(timeout=10), "no 'no worker connected' warning"
+            spawn_worker("w-late")
+        finally:
+            thread.join(timeout=BATCH_TIMEOUT + WORKER_START_TIMEOUT)
+        assert not thread.is_alive()
+    assert "error" not in result, result.get("error")
+    outcomes = result["outcomes"]
+    assert {o.worker for o in outcomes} == {"w-late"}
+    assert all(same(o.evaluation, r) for o, r in zip(outcomes, reference[:30]))
+
+
+def test_sigterm_withdraws_the_token_and_exits_cleanly(short_problem, bus, spawn_worker):
+    worker = spawn_worker("w-term")
+    with Dispatcher(bus, short_problem) as dispatcher:
+        assert dispatcher.wait_for_workers(1, timeout=WORKER_START_TIMEOUT), "worker did not come up"
+        worker.process.send_signal(signal.SIGTERM)
+        assert worker.process.wait(timeout=20) == 0
+        assert dispatcher.wait_for(lambda live: "w-term" not in live, timeout=10)
+    assert "w-term stopped" in worker.log_path.read_text()
