@@ -29,8 +29,8 @@ import numpy as np
 
 from .expression import ControlLaw
 from .frequency import FrequencyMeasure, amplitudes, observed_frequencies
-from .problem import CostKind, Problem
 from .model import OscillatorNetwork
+from .problem import CostKind, Problem
 from .simulation import IntegrationStatus, SimulationSettings, Trajectory, simulate
 
 logger = logging.getLogger(__name__)
