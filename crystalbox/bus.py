@@ -21,7 +21,9 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import signal
 import socket
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -243,3 +245,25 @@ class Bus:
             if reply.ok is not None:
                 answers.append(reply.ok.payload.to_bytes())
         return answers
+
+
+def run_router(listen: str = DEFAULT_ROUTER_ENDPOINT, *, stop: threading.Event | None = None) -> None:
+    """Run a standalone router on ``listen`` until SIGTERM/SIGINT (or ``stop`` is set).
+
+    ``crystalbox router --listen ENDPOINT``. Port 0 is not read back by Zenoh 1.10's
+    Python API: pick one with :func:`free_tcp_endpoint` instead.
+    """
+    stop = stop or threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    else:
+        previous = {}
+    try:
+        with Bus.router(listen):
+            logger.info("router listening on %s", listen)
+            while not stop.wait(timeout=0.5):  # wakes to let signal handlers run
+                pass
+        logger.info("router on %s stopped", listen)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -11,6 +11,9 @@ Sub-commands
     a synchronisation prediction (``--set NAME=VALUE`` overrides model parameters).
 ``validate --law LAW --problem CONFIG --point NAME=VALUE,...``
     The averaged prediction against a full simulation at each point.
+``worker --connect ENDPOINT [--procs N]``, ``router --listen ENDPOINT``
+    The bus: evaluation processes and a standalone Zenoh router;
+    ``evaluate --connect ENDPOINT`` evaluates through them.
 """
 
 from __future__ import annotations
@@ -26,9 +29,12 @@ from collections.abc import Sequence
 
 from analysis import analyze, validate
 from workers.fast import FastEvaluator, warm_up
+from workers.service import run_workers
 
 from . import __version__
+from .bus import DEFAULT_ROUTER_ENDPOINT, Bus, run_router
 from .config import ProblemConfig, load_config
+from .dispatch import Dispatcher, DispatchSettings
 from .errors import CrystalboxError, ExpressionError
 from .evaluation import Evaluation, evaluate, uncontrolled_amplitudes, with_measure
 from .expression import parse_infix
@@ -70,7 +76,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="the workers' compiled kernel (default) or the scipy reference (seconds per law)",
     )
     ev.add_argument("--json", action="store_true", help="print one JSON array instead of a table")
+    ev.add_argument("--connect", metavar="ENDPOINT", help="evaluate on the workers of the router at ENDPOINT")
+    _namespace_argument(ev)
     ev.set_defaults(handler=_evaluate_command)
+
+    wo = commands.add_parser(
+        "worker",
+        help="serve evaluations to whichever coordinator asks",
+        description="Start evaluation processes, each with its own Zenoh session, that connect to a router and "
+        "evaluate the candidates any coordinator sends them. SIGTERM or Ctrl-C ends them cleanly.",
+    )
+    wo.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    wo.add_argument("--procs", type=int, default=1, help="number of single-threaded evaluation processes")
+    wo.add_argument("--evaluator", choices=["fast", "noop"], default="fast",
+                    help="the compiled kernel, or a no-op for measuring the bus")
+    _namespace_argument(wo)
+    wo.set_defaults(handler=_worker_command)
+
+    ro = commands.add_parser(
+        "router", help="run a standalone Zenoh router",
+        description="Run a Zenoh router (multicast scouting off) until SIGTERM or Ctrl-C.",
+    )
+    ro.add_argument("--listen", default=DEFAULT_ROUTER_ENDPOINT, metavar="ENDPOINT",
+                    help=f"endpoint to listen on (default {DEFAULT_ROUTER_ENDPOINT})")
+    ro.set_defaults(handler=_router_command)
 
     an = commands.add_parser(
         "analyze",
@@ -100,6 +129,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     va.set_defaults(handler=_validate_command)
     return parser
+
+
+def _namespace_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--namespace", default="", help="key prefix, so that deployments can share a router")
 
 
 def _const_argument(parser: argparse.ArgumentParser) -> None:
@@ -209,34 +242,61 @@ class _Table:
         return "  ".join(values) + "  " + ", ".join(notes)
 
 
+def _local_evaluations(problem: Problem, laws, evaluator: str):
+    """(evaluation, elapsed ms) per law, in this process."""
+    # Compilation and the quenching yardstick (the uncontrolled system) are start-up,
+    # outside the per-law timings.
+    if evaluator == "fast":
+        warm_up()
+        score = FastEvaluator(problem).evaluate
+    else:
+        uncontrolled_amplitudes(problem)
+        score = functools.partial(evaluate, problem)
+    for law in laws:
+        started = time.perf_counter()
+        evaluation = score(law)
+        yield evaluation, 1000.0 * (time.perf_counter() - started)
+
+
+def _bus_evaluations(problem: Problem, laws, connect: str, namespace: str):
+    """(evaluation, ms of the request that carried it) per law, from the workers at ``connect``."""
+    settings = DispatchSettings(batch_size=1)  # one law per request, so its duration is its own
+    with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace, settings=settings) as dispatcher:
+        outcomes = dispatcher.evaluate_outcomes(laws)
+    for outcome in outcomes:
+        yield outcome.evaluation, 1000.0 * outcome.duration
+
+
 def _evaluate_command(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     problem = config.problem
     if args.measure:
         problem = with_measure(problem, FrequencyMeasure(args.measure))
     laws = _parse_laws(args.laws, config, args.const)
-    # Compilation and the quenching yardstick (the uncontrolled system) are start-up,
-    # outside the per-law timings.
-    if args.evaluator == "fast":
-        warm_up()
-        score = FastEvaluator(problem).evaluate
+    if args.connect:
+        results = _bus_evaluations(problem, laws, args.connect, args.namespace)
     else:
-        uncontrolled_amplitudes(problem)
-        score = functools.partial(evaluate, problem)
+        results = _local_evaluations(problem, laws, args.evaluator)
     table = None if args.json else _Table(problem, max(len(f) for f in args.laws))
     if table:
         print(table.header(), flush=True)
     records = []
-    for formula, law in zip(args.laws, laws, strict=True):
-        started = time.perf_counter()
-        evaluation = score(law)
-        elapsed_ms = 1000.0 * (time.perf_counter() - started)
+    for formula, (evaluation, elapsed_ms) in zip(args.laws, results, strict=True):
         if table:
             print(table.row(formula, evaluation), flush=True)
         else:
             records.append(evaluation_record(formula, evaluation, elapsed_ms))
     if not table:
         print(json.dumps(records, indent=1))
+    return 0
+
+
+def _worker_command(args: argparse.Namespace) -> int:
+    return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator)
+
+
+def _router_command(args: argparse.Namespace) -> int:
+    run_router(args.listen)
     return 0
 
 

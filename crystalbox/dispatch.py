@@ -436,3 +436,20 @@ class Dispatcher:
             events.put(("done", request_id))
         if self._on_send is not None:
             self._on_send(worker, len(task_ids))
+
+
+def evaluate_over_bus(connect: str, problem: Problem, laws: Sequence[ControlLaw], *, namespace: str = "",
+                      settings: DispatchSettings = DispatchSettings(),
+                      timeout: float | None = None) -> list[Evaluation]:
+    """Evaluate ``laws`` on the workers of the router at ``connect`` (``crystalbox evaluate --connect``).
+
+    Opens a client session, serves the problem by hash, dispatches, closes. While no
+    worker is connected a warning is logged every ``settings.idle_warning`` seconds.
+
+    Raises
+    ------
+    DispatchError
+        If ``timeout`` seconds pass or a candidate keeps failing.
+    """
+    with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace, settings=settings) as dispatcher:
+        return dispatcher.evaluate(laws, timeout=timeout)

@@ -423,7 +423,8 @@ class CandidateResult:
         task_id, costs, omega, amplitude, flags, penalty, message, steps, rhs_calls, constants = fields
 
         def floats(value: object, name: str) -> tuple[float, ...]:
-            return tuple(_float(v, f"{path}.{name}[{j}]") for j, v in enumerate(_list(value, f"{path}.{name}", max_len=1024)))
+            items = _list(value, f"{path}.{name}", max_len=1024)
+            return tuple(_float(v, f"{path}.{name}[{j}]") for j, v in enumerate(items))
 
         pairs = []
         for j, pair in enumerate(_list(constants, f"{path}.constants", max_len=1024)):

@@ -120,3 +120,27 @@ def test_validate_compares_with_a_full_simulation():
     result = run("validate", "--law", "0", "--problem", "examples/desync.toml", "--point", "c=0.022")
     assert result.returncode == 0, result.stderr
     assert "sync agreement 100%" in result.stdout and "sync True /True" in result.stdout
+
+
+@pytest.mark.slow
+def test_evaluate_through_router_and_workers_prints_the_local_output(short_sync):
+    """`crystalbox router`, `crystalbox worker --procs 2` and `evaluate --connect`, all real processes."""
+    from crystalbox.bus import free_tcp_endpoint
+
+    endpoint = free_tcp_endpoint()
+    router = subprocess.Popen([str(CRYSTALBOX), "router", "--listen", endpoint], cwd=ROOT)
+    worker = subprocess.Popen([str(CRYSTALBOX), "worker", "--connect", endpoint, "--procs", "2"], cwd=ROOT)
+    try:
+        laws = ["0", "-xdot0*exp(exp(k)+cos(k))", "exp(exp(exp(xdot0)))", "sin(exp(xdot0))"]
+        remote = run("evaluate", str(short_sync), "--json", "--connect", endpoint, "--", *laws)
+        local = run("evaluate", str(short_sync), "--json", "--", *laws)
+        assert remote.returncode == 0, remote.stderr
+        strip = lambda records: [{k: v for k, v in r.items() if k != "elapsed_ms"} for r in records]  # noqa: E731
+        assert strip(json.loads(remote.stdout)) == strip(json.loads(local.stdout))
+        worker.terminate()
+        assert worker.wait(timeout=30) == 0  # SIGTERM ends the workers cleanly
+    finally:
+        for process in (worker, router):
+            if process.poll() is None:
+                process.kill()
+                process.wait(timeout=30)
