@@ -14,10 +14,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# The reference evaluation of the paper's six synchronising controls (and the
-# uncontrolled system, law 0) on the sync preset.
+# The main job on the embedded default: the GP search of the paper's sync preset with
+# an embedded Zenoh router and one worker per core (it stops once laws reach Γ1 = 0).
 demo: $(STAMP)
-	$(BIN)/crystalbox evaluate examples/sync.toml --evaluator reference -- 0 'cos(xdot1)' 'cos(xdot0)' '-xdot0' 'sin(xdot1)' '-xdot1' 'sin(xdot0)'
+	$(BIN)/crystalbox run examples/sync.toml --out runs/demo
 
 # Every test, the slow end-to-end ones included, on all cores.
 test: $(STAMP)

@@ -11,6 +11,8 @@ Sub-commands
     a synchronisation prediction (``--set NAME=VALUE`` overrides model parameters).
 ``validate --law LAW --problem CONFIG --point NAME=VALUE,...``
     The averaged prediction against a full simulation at each point.
+``run CONFIG``
+    The GP search: embedded router, local workers, the final front (``front.json``).
 ``worker --connect ENDPOINT [--procs N]``, ``router --listen ENDPOINT``
     The bus: evaluation processes and a standalone Zenoh router;
     ``evaluate --connect ENDPOINT`` evaluates through them.
@@ -26,10 +28,13 @@ import math
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from analysis import analyze, validate
+from coordinator import Progress
+from coordinator import run as run_search
 from workers.fast import FastEvaluator, warm_up
-from workers.service import run_workers
+from workers.service import fast_evaluator, run_workers
 
 from . import __version__
 from .bus import DEFAULT_ROUTER_ENDPOINT, Bus, run_router
@@ -79,6 +84,23 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--connect", metavar="ENDPOINT", help="evaluate on the workers of the router at ENDPOINT")
     _namespace_argument(ev)
     ev.set_defaults(handler=_evaluate_command)
+
+    rn = commands.add_parser(
+        "run",
+        help="run the GP search: embedded router, local workers, the final front",
+        description="Run the NSGA-II genetic-programming search of a problem: host a Zenoh router, start one "
+        "worker per core (or --workers N), evaluate generation after generation, print the final front and "
+        "write it to the run directory (front.json, front.txt).",
+    )
+    rn.add_argument("config", help="problem configuration (TOML), e.g. examples/sync.toml")
+    rn.add_argument("--population", type=int, help="override gp.population")
+    rn.add_argument("--generations", type=int, help="override gp.generations")
+    rn.add_argument("--seed", type=int, help="override gp.seed")
+    rn.add_argument("--workers", type=int, help="local worker processes (default one per core; 0 = in this process)")
+    rn.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-<time>)")
+    rn.add_argument("--listen", metavar="ENDPOINT", help=f"embedded router endpoint (default {DEFAULT_ROUTER_ENDPOINT})")
+    rn.add_argument("--no-workers", action="store_true", help="start no local worker; wait for remote ones")
+    rn.set_defaults(handler=_run_command)
 
     wo = commands.add_parser(
         "worker",
@@ -288,6 +310,34 @@ def _evaluate_command(args: argparse.Namespace) -> int:
             records.append(evaluation_record(formula, evaluation, elapsed_ms))
     if not table:
         print(json.dumps(records, indent=1))
+    return 0
+
+
+def _show_progress(report: Progress) -> None:
+    best = "-" if report.best_first_cost is None else f"{report.best_first_cost:.6g}"
+    print(
+        f"\rgeneration {report.generation}: {report.done}/{report.total} evaluated, "
+        f"{report.per_second:.0f}/s, {report.workers_alive} workers, best Γ1 {best}, "
+        f"cache hits {report.cache_hits}   ",
+        end="", file=sys.stderr, flush=True,
+    )
+
+
+def _run_command(args: argparse.Namespace) -> int:
+    config = load_config(args.config)
+    out = args.out or Path("runs") / f"{config.problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    result = run_search(
+        config, out_dir=out, workers=args.workers, population=args.population, generations=args.generations,
+        seed=args.seed, listen=args.listen, no_workers=args.no_workers, progress=_show_progress,
+        local_evaluator=fast_evaluator,
+    )
+    print(file=sys.stderr)
+    print(result.front_table.read_text(), end="")
+    print(
+        f"{len(result.generations)} generation(s), {result.evaluations} evaluations, {result.cache_hits} cache hits, "
+        f"{result.seconds:.1f} s{' (stopped early: target reached)' if result.stopped_early else ''}; "
+        f"front written to {result.front_json}"
+    )
     return 0
 
 

@@ -9,6 +9,7 @@ paper's two reference experiments.
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import enum
 import math
@@ -23,15 +24,8 @@ from .expression import DEFAULT_MAX_BYTES, DEFAULT_MAX_HEIGHT, DEFAULT_MAX_NODES
 from .frequency import FrequencyMeasure, MeasureSettings
 from .model import OscillatorNetwork, default_sensors, sensor_index
 from .primitives import FUNCTIONS, PAPER_FUNCTION_SET, Primitives
-from .problem import CostKind, Objectives, Problem
+from .problem import ConstantFit, ConstantOptimizer, CostKind, Objectives, Problem
 from .simulation import Integrator, KernelSettings, SimulationSettings
-
-
-class ConstantOptimizer(enum.StrEnum):
-    """How the constants of a law are fitted before it is scored."""
-
-    LEASTSQ = "leastsq"  # Levenberg–Marquardt, as in the paper
-    NONE = "none"
 
 
 class TreeGeneration(enum.StrEnum):
@@ -80,6 +74,9 @@ class GPSettings:
     mutation_max_height: int = 20
     constant_optimizer: ConstantOptimizer = ConstantOptimizer.LEASTSQ
     initial_constant: float = 1.0
+    constant_budget: int = 20  # simulations per candidate law that uses constants
+    constant_lower: float = -10.0  # the bounded optimiser's search interval
+    constant_upper: float = 10.0
     target: float | None = None  # stop early once the best first cost is <= target
 
 
@@ -373,10 +370,16 @@ def _gp(root: _Table) -> GPSettings:
         mutation_max_height=table.integer("mutation_max_height", 20, minimum=0),
         constant_optimizer=table.choice("constant_optimizer", ConstantOptimizer, ConstantOptimizer.LEASTSQ),
         initial_constant=table.number("initial_constant", 1.0),
+        constant_budget=table.integer("constant_budget", 20, minimum=1),
+        constant_lower=table.number("constant_lower", -10.0),
+        constant_upper=table.number("constant_upper", 10.0),
         target=table.optional_number("target"),
     )
     if settings.max_height < settings.min_height:
         raise ConfigError(f"gp.max_height must be >= gp.min_height ({settings.min_height}), got {settings.max_height}")
+    if not settings.constant_lower < settings.constant_upper:
+        raise ConfigError(f"gp.constant_upper must be > gp.constant_lower ({settings.constant_lower}), "
+                          f"got {settings.constant_upper}")
     if settings.crossover_probability + settings.mutation_probability > 1:
         raise ConfigError(
             "gp.crossover_probability + gp.mutation_probability must be <= 1 (varOr picks one of them), got "
@@ -384,6 +387,21 @@ def _gp(root: _Table) -> GPSettings:
         )
     table.finish()
     return settings
+
+
+def constant_fit(gp: GPSettings) -> ConstantFit:
+    """The worker-side constant fit that ``[gp]`` asks for."""
+    return ConstantFit(optimizer=gp.constant_optimizer, initial=gp.initial_constant, budget=gp.constant_budget,
+                       lower=gp.constant_lower, upper=gp.constant_upper)
+
+
+def search_problem(config: ProblemConfig) -> Problem:
+    """The problem the GP search evaluates: ``config.problem`` with ``[gp]``'s constant fit.
+
+    ``config.problem`` itself keeps :attr:`ConstantOptimizer.NONE`, so that scoring given
+    laws (``crystalbox evaluate``) uses their constants as written.
+    """
+    return dataclasses.replace(config.problem, constant_fit=constant_fit(config.gp))
 
 
 def parse_config(data: dict, *, name: str = "problem") -> ProblemConfig:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 
 from .expression import TreeLimits
@@ -41,6 +42,53 @@ class Objectives:
     penalty: float = 1000.0
 
 
+class ConstantOptimizer(enum.StrEnum):
+    """How the constants of a law are fitted before it is scored.
+
+    ``leastsq``
+        Levenberg–Marquardt on the first cost (``scipy.optimize.least_squares``,
+        ``method="lm"``), as in the paper. Γ1 measured from zero crossings is piecewise
+        constant in the constants, so the finite-difference Jacobian is usually zero and
+        LM stops at the initial value.
+    ``bounded``
+        Derivative-free: a uniform grid over ``[lower, upper]`` evaluated in one kernel
+        call, then Brent's bounded search (``minimize_scalar(method="bounded")``) in the
+        bracket around the best grid point; one constant at a time.
+    ``none``
+        Score the law with the constants it carries.
+    """
+
+    LEASTSQ = "leastsq"
+    BOUNDED = "bounded"
+    NONE = "none"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ConstantFit:
+    """How a worker fits a law's constants before returning its costs.
+
+    It is part of the :class:`Problem`, so the problem hash covers the optimiser and its
+    budget and a cached result is never reused under other fit settings. ``budget``
+    bounds the simulations per candidate (the final scoring included); the fit starts
+    from ``initial`` for every constant; ``lower``/``upper`` bound the ``bounded`` search.
+    """
+
+    optimizer: ConstantOptimizer = ConstantOptimizer.NONE
+    initial: float = 1.0
+    budget: int = 20
+    lower: float = -10.0
+    upper: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.budget < 1:
+            raise ValueError(f"ConstantFit.budget must be >= 1, got {self.budget}")
+        for name in ("initial", "lower", "upper"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"ConstantFit.{name} must be finite, got {getattr(self, name)}")
+        if not self.lower < self.upper:
+            raise ValueError(f"ConstantFit.lower must be < upper, got [{self.lower}, {self.upper}]")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Problem:
     """A controlled network, what laws may read, how they are simulated and scored."""
@@ -53,3 +101,6 @@ class Problem:
     measure: MeasureSettings = MeasureSettings()
     objectives: Objectives = Objectives()
     limits: TreeLimits = TreeLimits()
+    # NONE by default: scoring given laws (``crystalbox evaluate``, the paper's tables)
+    # keeps their constants; the GP search sets it from ``[gp]`` (config.search_problem).
+    constant_fit: ConstantFit = ConstantFit()

@@ -43,7 +43,7 @@ from .frequency import MeasureSettings
 from .keys import check_problem_hash, check_worker_id
 from .model import OscillatorNetwork
 from .primitives import Primitives
-from .problem import Objectives, Problem
+from .problem import ConstantFit, Objectives, Problem
 from .simulation import KernelSettings, SimulationSettings
 
 PROTOCOL_VERSION = 1
@@ -198,7 +198,7 @@ class UnknownVersion(ProtocolError):
 _PROBLEM_TYPES: dict[str, type] = {
     cls.__name__: cls
     for cls in (Problem, OscillatorNetwork, Primitives, SimulationSettings, KernelSettings,
-                MeasureSettings, Objectives, TreeLimits)
+                MeasureSettings, Objectives, TreeLimits, ConstantFit)
 }
 
 

@@ -57,10 +57,15 @@ def default_worker_id() -> str:
 
 
 def fast_evaluator(problem: Problem) -> Evaluator:
-    """The compiled kernel's batch evaluator for ``problem``."""
+    """The compiled kernel's batch evaluator for ``problem``, constants fitted per ``problem.constant_fit``.
+
+    Results carry the fitted constants (:class:`CandidateResult` sends ``evaluation.law``'s).
+    """
+    from .constants import fit_many
     from .fast import FastEvaluator
 
-    return FastEvaluator(problem).evaluate_many
+    evaluator = FastEvaluator(problem)
+    return lambda laws: fit_many(evaluator, laws)
 
 
 def noop_evaluator(problem: Problem) -> Evaluator:

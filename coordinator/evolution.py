@@ -1,0 +1,255 @@
+"""NSGA-II genetic programming on DEAP, in ask/tell form.
+
+::
+
+    evolution = Evolution(problem, gp)
+    while not evolution.done:
+        laws = evolution.ask()                 # the candidates whose costs are needed
+        evolution.tell(evaluate(laws))         # their evaluations, in the same order
+    front = evolution.front()
+
+One generation, mu + lambda style (the paper's table ``tab:setup``; every number from
+:class:`~crystalbox.config.GPSettings`)::
+
+    generation 0:  P = genHalfAndHalf(min_height, max_height) × population; evaluate P
+                   P = selNSGA2(P, population)            # ranks and crowding distances
+    generation g:  parents = selTournament(P, population, tournament_size)
+                   O = varOr(parents, population, crossover_probability, mutation_probability)
+                       mate   = cxOnePoint,                      staticLimit(height, crossover_max_height)
+                       mutate = mutUniform(genFull(0, 2)),        staticLimit(height, mutation_max_height)
+                   evaluate the offspring whose fitness varOr invalidated
+                   P = selNSGA2(P + O, population)
+    stop after ``generations`` bred generations, or as soon as min Γ1 <= ``target``.
+
+``selTournament`` on a multi-objective fitness compares lexicographically (Γ1 first,
+then length), which is DEAP's behaviour and what the paper's setup names.
+
+Randomness: DEAP draws from the global :mod:`random`. The global generator is seeded
+from ``gp.seed`` here, and its state is saved after every ``ask``/``tell`` and restored
+before the next, so the evolution depends only on the seed and on the costs told back,
+whatever else in the process draws from :mod:`random` in between (a second run, a
+library). Costs that are not finite (an unmeasured frequency) and laws beyond the
+problem's tree limits get the problem's penalty cost, so NSGA-II never sorts NaN.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import operator
+import random
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+from deap import base, gp, tools
+from deap.algorithms import varOr
+
+from crystalbox import ControlLaw, Evaluation, GPSettings, Problem, deap_primitive_set, law_from_deap, to_infix
+from crystalbox.errors import ExpressionError
+from crystalbox.evaluation import costs_of
+from crystalbox.expression import TreeLimits
+
+from .individuals import individual_class
+
+logger = logging.getLogger(__name__)
+
+MUTATION_MIN_HEIGHT = 0  # mutUniform's replacement subtrees: genFull with heights 0..2
+MUTATION_MAX_HEIGHT = 2
+_UNBOUNDED = TreeLimits(max_nodes=10**9, max_height=10**6, max_bytes=10**12)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GenerationSummary:
+    """What one ``tell`` did: the generation, how many laws were told, the best first cost."""
+
+    generation: int
+    told: int
+    penalised_unsent: int  # laws beyond the tree limits, penalised without evaluation
+    best_first_cost: float
+    front_size: int
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Scored:
+    """A law with the costs NSGA-II used (finite) and the evaluation behind them (None if unsent)."""
+
+    law: ControlLaw
+    costs: tuple[float, ...]
+    evaluation: Evaluation | None
+
+    @property
+    def flags(self) -> tuple[str, ...]:
+        if self.evaluation is None:
+            return ("beyond_tree_limits",)
+        penalty = () if self.evaluation.penalty is None else (f"penalty:{self.evaluation.penalty}",)
+        return self.evaluation.flags + penalty
+
+
+class Evolution:
+    """The GP search as an ask/tell object.
+
+    Parameters
+    ----------
+    problem
+        What the laws are built from (primitives), the tree limits and the penalty.
+    gp_settings
+        Population, generations, operators and their probabilities, seed, target.
+
+    Raises
+    ------
+    ValueError
+        If the problem has no costs.
+    """
+
+    def __init__(self, problem: Problem, gp_settings: GPSettings) -> None:
+        self.problem = problem
+        self.settings = gp_settings
+        self._individual = individual_class(len(problem.objectives.costs))
+        self._pset = deap_primitive_set(problem.primitives)
+        toolbox = base.Toolbox()
+        toolbox.register("expr", gp.genHalfAndHalf, pset=self._pset,
+                         min_=gp_settings.min_height, max_=gp_settings.max_height)
+        toolbox.register("individual", tools.initIterate, self._individual, toolbox.expr)
+        toolbox.register("mate", gp.cxOnePoint)
+        toolbox.register("mutation_subtree", gp.genFull, min_=MUTATION_MIN_HEIGHT, max_=MUTATION_MAX_HEIGHT)
+        toolbox.register("mutate", gp.mutUniform, expr=toolbox.mutation_subtree, pset=self._pset)
+        height = operator.attrgetter("height")
+        toolbox.decorate("mate", gp.staticLimit(key=height, max_value=gp_settings.crossover_max_height))
+        toolbox.decorate("mutate", gp.staticLimit(key=height, max_value=gp_settings.mutation_max_height))
+        self._toolbox = toolbox
+        self._random_state = random.Random(gp_settings.seed).getstate()
+        self.generation = 0
+        self.population: list[Any] = []
+        self._offspring: list[Any] | None = None
+        self._asked: list[Any] = []
+        self.done = False
+        self.stopped_early = False
+
+    @contextmanager
+    def _random(self) -> Iterator[None]:
+        """DEAP's global generator, in this evolution's state for the duration of the block."""
+        saved = random.getstate()
+        random.setstate(self._random_state)
+        try:
+            yield
+        finally:
+            self._random_state = random.getstate()
+            random.setstate(saved)
+
+    def _law(self, individual: Any, limits: TreeLimits) -> ControlLaw:
+        return law_from_deap(individual, self.problem.primitives, limits=limits,
+                             default_constant=self.settings.initial_constant)
+
+    def ask(self) -> list[ControlLaw]:
+        """The laws whose evaluations :meth:`tell` needs next, in a fixed order.
+
+        Raises
+        ------
+        RuntimeError
+            If the evolution is done, or the previous ask was not told.
+        """
+        if self.done:
+            raise RuntimeError("the evolution is done: nothing to ask")
+        if self._offspring is not None:
+            raise RuntimeError("tell() the previous ask's evaluations first")
+        with self._random():
+            if self.generation == 0:
+                offspring = [self._toolbox.individual() for _ in range(self.settings.population)]
+            else:
+                parents = tools.selTournament(self.population, len(self.population),
+                                              tournsize=self.settings.tournament_size)
+                offspring = varOr(parents, self._toolbox, self.settings.population,
+                                  self.settings.crossover_probability, self.settings.mutation_probability)
+        self._offspring = offspring
+        self._asked = []
+        laws = []
+        self._unsent = 0
+        for individual in offspring:
+            if individual.fitness.valid:  # reproduced unchanged by varOr: its costs are known
+                continue
+            try:
+                law = self._law(individual, self.problem.limits)
+            except ExpressionError:  # too large for the workers' decoder: penalise, do not send
+                law = self._law(individual, _UNBOUNDED)
+                self._assign(individual, Scored(law=law, costs=self._penalty_costs(law), evaluation=None))
+                self._unsent += 1
+                continue
+            self._asked.append(individual)
+            laws.append(law)
+        return laws
+
+    def _penalty_costs(self, law: ControlLaw) -> tuple[float, ...]:
+        return costs_of(self.problem, law, None)
+
+    def _finite(self, law: ControlLaw, costs: Sequence[float]) -> tuple[float, ...]:
+        penalty = self._penalty_costs(law)
+        return tuple(float(c) if math.isfinite(c) else p for c, p in zip(costs, penalty, strict=True))
+
+    @staticmethod
+    def _assign(individual: Any, scored: Scored) -> None:
+        individual.fitness.values = scored.costs
+        individual.scored = scored
+
+    def tell(self, evaluations: Sequence[Evaluation]) -> GenerationSummary:
+        """Take the evaluations of the last :meth:`ask`'s laws (same order) and select the next population.
+
+        Raises
+        ------
+        RuntimeError
+            If nothing was asked.
+        ValueError
+            If the number of evaluations differs from the number of laws asked.
+        """
+        if self._offspring is None:
+            raise RuntimeError("ask() first")
+        if len(evaluations) != len(self._asked):
+            raise ValueError(f"asked for {len(self._asked)} evaluations, told {len(evaluations)}")
+        for individual, evaluation in zip(self._asked, evaluations, strict=True):
+            self._assign(individual, Scored(law=evaluation.law, costs=self._finite(evaluation.law, evaluation.costs),
+                                            evaluation=evaluation))
+        offspring, self._offspring = self._offspring, None
+        pool = offspring if self.generation == 0 else self.population + offspring
+        with self._random():
+            self.population = tools.selNSGA2(pool, self.settings.population)
+        best = min(individual.fitness.values[0] for individual in self.population)
+        summary = GenerationSummary(generation=self.generation, told=len(evaluations),
+                                    penalised_unsent=self._unsent, best_first_cost=best,
+                                    front_size=len(self.front()))
+        target = self.settings.target
+        if target is not None and best <= target:
+            self.done = self.stopped_early = True
+        elif self.generation >= self.settings.generations:
+            self.done = True
+        self.generation += 1
+        return summary
+
+    def front(self) -> tuple[Scored, ...]:
+        """The first non-dominated front of the population: distinct laws, sorted by costs then infix."""
+        if not self.population:
+            return ()
+        (first, *_) = tools.sortNondominated(self.population, len(self.population), first_front_only=True)
+        unique: dict[tuple, Scored] = {}
+        for individual in first:
+            scored: Scored = individual.scored
+            unique.setdefault((scored.law.tokens, scored.law.constants), scored)
+        return tuple(sorted(unique.values(), key=lambda s: (s.costs, to_infix(s.law))))
+
+
+def evolve(problem: Problem, gp_settings: GPSettings,
+           evaluate: Callable[[Sequence[ControlLaw]], Sequence[Evaluation]], *,
+           on_generation: Callable[[GenerationSummary], None] | None = None) -> Evolution:
+    """Run an :class:`Evolution` to the end with ``evaluate(laws) -> evaluations``; returns it, done.
+
+    ``on_generation(summary)`` is called after every generation.
+    """
+    evolution = Evolution(problem, gp_settings)
+    while not evolution.done:
+        summary = evolution.tell(evaluate(evolution.ask()))
+        if on_generation is not None:
+            on_generation(summary)
+    return evolution
+
+
+__all__ = ["Evolution", "GenerationSummary", "Scored", "evolve"]

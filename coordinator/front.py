@@ -1,0 +1,58 @@
+"""The final front as data (``front.json``) and as the paper's kind of table (``front.txt``)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+
+import sympy
+
+from crystalbox import law_to_wire, simplified, to_infix
+
+from .evolution import Scored
+
+
+def front_records(front: Sequence[Scored]) -> list[dict]:
+    """One plain-data record per member: law (infix), tree (wire form), length, constants, costs, flags."""
+    return [
+        {
+            "law": to_infix(member.law),
+            "tree": law_to_wire(member.law),
+            "length": member.law.length,
+            "constants": dict(member.law.constants),
+            "costs": list(member.costs),
+            "flags": list(member.flags),
+        }
+        for member in front
+    ]
+
+
+def front_json(front: Sequence[Scored]) -> str:
+    """``front.json``'s text: a JSON array, byte-identical for identical fronts (floats by repr)."""
+    return json.dumps(front_records(front), indent=2, ensure_ascii=False, allow_nan=False) + "\n"
+
+
+def _expression(member: Scored) -> str:
+    try:
+        return str(simplified(member.law, substitute_constants=True))
+    except (sympy.SympifyError, TypeError, ValueError, RecursionError):  # show the tree as written instead
+        return to_infix(member.law)
+
+
+def front_table(front: Sequence[Scored]) -> str:
+    """A plain-text table: Γ1, length, simplified law (constants substituted), fitted constants, flags."""
+    rows = [("Γ1", "length", "law (simplified)", "constants", "flags")]
+    for member in front:
+        first = member.costs[0]
+        rows.append((
+            f"{first:.6g}" if math.isfinite(first) else str(first),
+            str(member.law.length),
+            _expression(member),
+            ", ".join(f"{name} = {value:.6g}" for name, value in member.law.constants) or "-",
+            ", ".join(member.flags) or "-",
+        ))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip() for row in rows]
+    lines.insert(1, "  ".join("-" * width for width in widths))
+    return "\n".join(lines) + "\n"

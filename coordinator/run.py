@@ -1,0 +1,302 @@
+"""One GP run end to end: embedded router, local workers, the evolution, ``front.json``.
+
+::
+
+    result = run(load_config("examples/sync.toml"), out_dir="out")
+
+The run hosts a Zenoh router (``tcp/127.0.0.1:7447`` or ``listen``), starts ``workers``
+processes of ``python -m workers.service --connect <endpoint>`` (none with
+``no_workers=True``: remote workers connect to the endpoint instead), and evaluates each
+generation's new laws through :class:`~crystalbox.dispatch.Dispatcher` behind the run's
+:class:`~coordinator.cache.EvaluationCache`. ``workers=0`` evaluates in this process
+with ``local_evaluator(problem)`` instead (no bus), the same function the workers run.
+Worker processes are stopped in a ``finally``: at the end, on Ctrl-C and on errors.
+
+Files written to ``out_dir``: ``front.json`` (byte-identical for the same settings),
+``front.txt`` (the table), ``logs/worker-<i>.log``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from crystalbox import ControlLaw, Evaluation, Problem, ProblemConfig
+from crystalbox.bus import DEFAULT_ROUTER_ENDPOINT, Bus
+from crystalbox.config import search_problem
+from crystalbox.dispatch import Dispatcher, DispatchSettings
+from crystalbox.errors import CrystalboxError
+from crystalbox.protocol import problem_hash
+
+from .cache import CacheStats, EvaluationCache
+from .evolution import Evolution, Scored
+from .front import front_json, front_table
+
+logger = logging.getLogger(__name__)
+
+ROOT = Path(__file__).resolve().parents[1]
+WORKER_START_TIMEOUT = 60.0  # a cold numba cache compiles for ~7 s per process; cores may be shared
+WORKER_STOP_TIMEOUT = 10.0
+PROGRESS_CHUNKS = 4  # a generation is dispatched in this many slices, with a progress report after each
+MIN_SLICE = 64
+
+
+class RunError(CrystalboxError):
+    """A run cannot proceed: no worker came up, or all local workers died."""
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Progress:
+    """A progress report: after each dispatched slice of a generation."""
+
+    generation: int
+    done: int  # evaluations of this generation answered (cache hits included)
+    total: int  # laws this generation asks for
+    per_second: float  # fresh evaluations per second over this generation so far
+    workers_alive: int
+    best_first_cost: float | None  # None until the first generation is told
+    cache_hits: int  # of this generation so far
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class GenerationRecord:
+    """One generation: laws asked, cache statistics, best first cost, front size, seconds."""
+
+    generation: int
+    asked: int
+    cache_hits: int
+    evaluated: int
+    best_first_cost: float
+    front_size: int
+    seconds: float
+
+    @property
+    def hit_rate(self) -> float:
+        return self.cache_hits / self.asked if self.asked else 0.0
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class RunResult:
+    """A finished run: the front (canonical order), per-generation records, totals and files."""
+
+    front: tuple[Scored, ...]
+    generations: tuple[GenerationRecord, ...]
+    stopped_early: bool
+    seed: int
+    evaluations: int  # fresh evaluations (cache misses)
+    cache_hits: int
+    seconds: float
+    front_json: Path
+    front_table: Path
+
+
+def _spawn_workers(count: int, connect: str, log_dir: Path) -> list[tuple[subprocess.Popen, object]]:
+    log_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    started = []
+    try:
+        for i in range(count):
+            log = open(log_dir / f"worker-{i}.log", "wb")  # a file, not a pipe: a full pipe blocks the worker
+            command = [sys.executable, "-m", "workers.service", "--connect", connect, "--procs", "1"]
+            process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                       env=env)
+            started.append((process, log))
+    except BaseException:
+        _stop_workers(started)
+        raise
+    return started
+
+
+def _stop_workers(started: Sequence[tuple[subprocess.Popen, object]]) -> None:
+    for process, _log in started:
+        if process.poll() is None:
+            process.terminate()  # SIGTERM: the worker withdraws its token and closes its session
+    for process, log in started:
+        try:
+            process.wait(timeout=WORKER_STOP_TIMEOUT)
+        except subprocess.TimeoutExpired:
+            logger.warning("worker %d did not stop in %.0f s: killing it", process.pid, WORKER_STOP_TIMEOUT)
+            process.kill()
+            process.wait()
+        log.close()
+
+
+def _settings(config: ProblemConfig, population: int | None, generations: int | None,
+              seed: int | None) -> ProblemConfig:
+    changes = {name: value for name, value in
+               (("population", population), ("generations", generations), ("seed", seed)) if value is not None}
+    if population is not None and population < 2:
+        raise ValueError(f"population must be >= 2, got {population}")
+    if generations is not None and generations < 0:
+        raise ValueError(f"generations must be >= 0, got {generations}")
+    return dataclasses.replace(config, gp=dataclasses.replace(config.gp, **changes))
+
+
+def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = None, population: int | None = None,
+        generations: int | None = None, seed: int | None = None, listen: str | None = None,
+        no_workers: bool = False, progress: Callable[[Progress], None] | None = None,
+        local_evaluator: Callable[[Problem], Callable[[Sequence[ControlLaw]], list[Evaluation]]] | None = None,
+        dispatch_settings: DispatchSettings = DispatchSettings(),
+        on_send: Callable[[str, int], None] | None = None) -> RunResult:
+    """Run the GP search of ``config`` and write its front.
+
+    Parameters
+    ----------
+    config
+        The loaded configuration; its ``[gp]`` table drives the search and the constant fit.
+    out_dir
+        Directory for ``front.json``, ``front.txt`` and worker logs (created).
+    workers
+        Local worker processes to start; None means one per core; 0 evaluates in this
+        process with ``local_evaluator`` (no router).
+    population, generations, seed
+        Override ``[gp]``'s values.
+    listen
+        The embedded router's endpoint (default ``tcp/127.0.0.1:7447``).
+    no_workers
+        Start no local worker: serve the router for remote ones. With ``workers`` given,
+        wait (up to ``WORKER_START_TIMEOUT``) until that many are connected before the
+        first generation; otherwise start at once (the dispatcher warns while none is there).
+    progress
+        Called with a :class:`Progress` after each dispatched slice of a generation.
+    local_evaluator
+        ``problem -> evaluate(laws)`` for ``workers=0``; the command passes
+        ``workers.service.fast_evaluator`` (the coordinator does not import the workers).
+    dispatch_settings, on_send
+        Passed to the dispatcher (batching; instrumentation for tests).
+
+    Returns
+    -------
+    RunResult
+
+    Raises
+    ------
+    RunError
+        If no local worker comes up within ``WORKER_START_TIMEOUT`` or all of them die.
+    ValueError
+        On an invalid override, or ``workers=0`` without ``local_evaluator``.
+    """
+    started = time.perf_counter()
+    config = _settings(config, population, generations, seed)
+    problem = search_problem(config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    count = (os.cpu_count() or 1) if workers is None else workers
+    if count < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}")
+    in_process = count == 0 and not no_workers
+    if in_process and local_evaluator is None:
+        raise ValueError("workers=0 needs local_evaluator (e.g. workers.service.fast_evaluator)")
+    logger.info("run of %s: seed %d, population %d, %d generations, %s", problem.name, config.gp.seed,
+                config.gp.population, config.gp.generations,
+                "in process" if in_process else "remote workers" if no_workers else f"{count} local workers")
+    if in_process:
+        assert local_evaluator is not None
+        evaluate = local_evaluator(problem)
+        def local(laws: Sequence[ControlLaw], report: Callable[[int], None]) -> list[Evaluation]:
+            results = evaluate(laws)
+            report(len(results))
+            return results
+
+        evolution, records = _search(problem, config, local, lambda: 0, progress)
+    else:
+        endpoint = listen or DEFAULT_ROUTER_ENDPOINT
+        processes: list = []
+        with Bus.router(endpoint) as bus, Dispatcher(bus, problem, settings=dispatch_settings,
+                                                     on_send=on_send) as dispatcher:
+            try:
+                if not no_workers:
+                    processes = _spawn_workers(count, endpoint, out / "logs")
+                    deadline = time.monotonic() + WORKER_START_TIMEOUT
+                    # One-second waits on the liveliness event, so that dead processes are noticed too.
+                    while not dispatcher.wait_for(lambda live: len(live) >= count, 1.0):
+                        if _all_dead(processes):
+                            raise RunError(f"all local workers exited (logs in {out / 'logs'})")
+                        if time.monotonic() >= deadline:
+                            if dispatcher.workers():
+                                break
+                            raise RunError(f"no worker came up within {WORKER_START_TIMEOUT} s "
+                                           f"(logs in {out / 'logs'})")
+                    logger.info("%d of %d workers up", len(dispatcher.workers()), count)
+                elif workers:  # remote workers: wait for as many as asked for, then go with those present
+                    if not dispatcher.wait_for_workers(count, WORKER_START_TIMEOUT):
+                        logger.warning("%d of %d remote workers connected after %.0f s; going on",
+                                       len(dispatcher.workers()), count, WORKER_START_TIMEOUT)
+
+                def dispatched(laws: Sequence[ControlLaw], report: Callable[[int], None]) -> list[Evaluation]:
+                    if processes and _all_dead(processes) and not dispatcher.workers():
+                        raise RunError(f"all local workers exited (logs in {out / 'logs'})")
+                    # Slices only for progress reports; never so small that workers idle at each slice's tail.
+                    size = max(-(-len(laws) // PROGRESS_CHUNKS), MIN_SLICE)
+                    results: list[Evaluation] = []
+                    for begin in range(0, len(laws), size):
+                        results += dispatcher.evaluate(laws[begin:begin + size])
+                        report(len(results))
+                    return results
+
+                evolution, records = _search(problem, config, dispatched, lambda: len(dispatcher.workers()),
+                                             progress)
+            finally:
+                _stop_workers(processes)
+    front = evolution.front()
+    json_path, table_path = out / "front.json", out / "front.txt"
+    json_path.write_text(front_json(front), encoding="utf-8")
+    table_path.write_text(front_table(front), encoding="utf-8")
+    return RunResult(
+        front=front, generations=tuple(records), stopped_early=evolution.stopped_early, seed=config.gp.seed,
+        evaluations=sum(r.evaluated for r in records), cache_hits=sum(r.cache_hits for r in records),
+        seconds=time.perf_counter() - started, front_json=json_path, front_table=table_path,
+    )
+
+
+def _all_dead(processes: Sequence[tuple[subprocess.Popen, object]]) -> bool:
+    return bool(processes) and all(process.poll() is not None for process, _ in processes)
+
+
+def _search(problem: Problem, config: ProblemConfig,
+            evaluate: Callable[[Sequence[ControlLaw], Callable[[int], None]], list[Evaluation]],
+            alive: Callable[[], int], progress: Callable[[Progress], None] | None
+            ) -> tuple[Evolution, list[GenerationRecord]]:
+    """The ask/tell loop with the cache; ``evaluate(laws, report)`` calls ``report(done)`` as it goes."""
+    evolution = Evolution(problem, config.gp)
+    cache = EvaluationCache(problem_hash(problem))
+    records: list[GenerationRecord] = []
+    best: float | None = None
+    while not evolution.done:
+        generation_started = time.perf_counter()
+        laws = evolution.ask()
+        misses = len({(law.tokens, law.constants) for law in laws} - cache.seen(laws))
+        hits = len(laws) - misses
+
+        def report(done: int, *, generation: int = evolution.generation, total: int = len(laws),
+                   hits: int = hits, t0: float = generation_started) -> None:
+            if progress is not None:
+                elapsed = max(time.perf_counter() - t0, 1e-9)
+                progress(Progress(generation=generation, done=hits + done, total=total, per_second=done / elapsed,
+                                  workers_alive=alive(), best_first_cost=best, cache_hits=hits))
+
+        evaluations, stats = cache.evaluate(laws, lambda fresh: evaluate(fresh, report))
+        if stats.evaluated == 0:
+            report(0)
+        summary = evolution.tell(evaluations)
+        best = summary.best_first_cost
+        record = _record(summary.generation, stats, summary.best_first_cost, summary.front_size,
+                         time.perf_counter() - generation_started)
+        records.append(record)
+        logger.info("generation %d: %d laws, %d evaluated, cache hit rate %.0f %%, best Γ1 %.6g, front %d, %.1f s",
+                    record.generation, record.asked, record.evaluated, 100 * record.hit_rate,
+                    record.best_first_cost, record.front_size, record.seconds)
+    return evolution, records
+
+
+def _record(generation: int, stats: CacheStats, best: float, front_size: int, seconds: float) -> GenerationRecord:
+    return GenerationRecord(generation=generation, asked=stats.asked, cache_hits=stats.hits,
+                            evaluated=stats.evaluated, best_first_cost=best, front_size=front_size, seconds=seconds)

@@ -1,0 +1,104 @@
+"""coordinator.run end to end: files, progress, and the same front whatever serves the evaluations."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from coordinator import Progress, run
+from crystalbox.bus import free_tcp_endpoint
+from crystalbox.config import ConstantOptimizer
+from crystalbox.dispatch import DispatchSettings
+from workers.service import fast_evaluator
+
+ROOT = Path(__file__).resolve().parents[2]
+WORKER_START_TIMEOUT = 60.0
+
+
+def test_in_process_run_writes_the_same_front_twice(short_sync, tmp_path):
+    reports: list[Progress] = []
+    first = run(short_sync, out_dir=tmp_path / "a", workers=0, local_evaluator=fast_evaluator,
+                progress=reports.append)
+    second = run(short_sync, out_dir=tmp_path / "b", workers=0, local_evaluator=fast_evaluator)
+    text = first.front_json.read_bytes()
+    assert text == second.front_json.read_bytes()
+    records = json.loads(text)
+    assert records and set(records[0]) == {"law", "tree", "length", "constants", "costs", "flags"}
+    assert [(r["costs"], r["law"]) for r in records] == sorted((r["costs"], r["law"]) for r in records)
+    assert all(r["length"] == len(r["tree"]["tokens"]) for r in records)
+    table = first.front_table.read_text()
+    assert table.splitlines()[0].split()[:2] == ["Γ1", "length"] and len(table.splitlines()) == len(records) + 2
+    assert len(first.generations) == short_sync.gp.generations + 1 and not first.stopped_early
+    assert first.evaluations + first.cache_hits == sum(g.asked for g in first.generations)
+    assert {r.generation for r in reports} == set(range(short_sync.gp.generations + 1))
+    for generation in range(short_sync.gp.generations + 1):
+        done = [r.done for r in reports if r.generation == generation]
+        assert done == sorted(done) and done[-1] == reports[[r.generation for r in reports].index(generation)].total
+    assert all(r.workers_alive == 0 and r.cache_hits <= r.done <= r.total for r in reports)
+
+
+def test_overrides_and_invalid_calls(short_sync, tmp_path):
+    result = run(short_sync, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator, population=10,
+                 generations=1, seed=7)
+    assert result.seed == 7 and result.generations[0].asked == 10 and len(result.generations) == 2
+    with pytest.raises(ValueError, match="local_evaluator"):
+        run(short_sync, out_dir=tmp_path, workers=0)
+    with pytest.raises(ValueError, match="population"):
+        run(short_sync, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator, population=1)
+
+
+@pytest.mark.slow
+def test_front_is_byte_identical_in_process_one_two_workers_and_a_worker_killed(short_sync, tmp_path):
+    config = dataclasses.replace(short_sync, gp=dataclasses.replace(
+        short_sync.gp, population=16, generations=2, constant_optimizer=ConstantOptimizer.BOUNDED,
+        constant_budget=8))
+    reference = run(config, out_dir=tmp_path / "in-process", workers=0, local_evaluator=fast_evaluator)
+    expected = reference.front_json.read_bytes()
+    assert any(record["constants"] for record in json.loads(expected)), "the front holds a law with k fitted"
+    for count in (1, 2):
+        result = run(config, out_dir=tmp_path / f"workers-{count}", workers=count, listen=free_tcp_endpoint())
+        assert result.front_json.read_bytes() == expected, f"{count} worker(s)"
+
+    # Two external workers; the victim is SIGKILLed with a request in flight in generation 1.
+    endpoint = free_tcp_endpoint()
+    processes: dict[str, subprocess.Popen] = {}
+    logs = []
+    armed = threading.Event()
+    killed = threading.Event()
+
+    def on_progress(report: Progress) -> None:
+        if report.generation == 0 and report.done == report.total:
+            armed.set()
+
+    def on_send(worker: str, _tasks: int) -> None:
+        if worker == "victim" and armed.is_set() and not killed.is_set():
+            processes["victim"].send_signal(signal.SIGKILL)
+            killed.set()
+
+    try:
+        for name in ("victim", "survivor"):
+            log = open(tmp_path / f"{name}.log", "wb")
+            logs.append(log)
+            processes[name] = subprocess.Popen(
+                [sys.executable, "-m", "workers.service", "--connect", endpoint, "--worker-id", name],
+                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        result = run(config, out_dir=tmp_path / "killed", workers=2, no_workers=True, listen=endpoint,
+                     dispatch_settings=DispatchSettings(batch_size=2, request_timeout=30.0),
+                     progress=on_progress, on_send=on_send)
+        assert killed.is_set(), "the victim received work in generation 1 and was killed"
+        assert processes["victim"].wait(timeout=10) == -signal.SIGKILL
+        assert result.front_json.read_bytes() == expected
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.kill()
+            process.wait(timeout=10)
+        for log in logs:
+            log.close()
