@@ -21,6 +21,7 @@ Sub-commands
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import logging
@@ -100,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--out", metavar="DIR", help="run directory (default runs/<name>-<time>)")
     rn.add_argument("--listen", metavar="ENDPOINT", help=f"embedded router endpoint (default {DEFAULT_ROUTER_ENDPOINT})")
     rn.add_argument("--no-workers", action="store_true", help="start no local worker; wait for remote ones")
+    rn.add_argument("--measure", choices=[m.value for m in FrequencyMeasure], help="override measure.kind")
     rn.set_defaults(handler=_run_command)
 
     wo = commands.add_parser(
@@ -325,6 +327,8 @@ def _show_progress(report: Progress) -> None:
 
 def _run_command(args: argparse.Namespace) -> int:
     config = load_config(args.config)
+    if args.measure:
+        config = dataclasses.replace(config, problem=with_measure(config.problem, FrequencyMeasure(args.measure)))
     out = args.out or Path("runs") / f"{config.problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     result = run_search(
         config, out_dir=out, workers=args.workers, population=args.population, generations=args.generations,
