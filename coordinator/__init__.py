@@ -6,11 +6,14 @@ the edge that hosts the router, starts workers and writes the front.
 """
 
 from .cache import CacheStats, EvaluationCache
-from .evolution import Evolution, GenerationSummary, Scored, evolve
+from .evolution import Evolution, EvolutionSnapshot, GenerationSummary, Scored, evolve
 from .front import front_json, front_records, front_table
+from .replay import RunLog, RunLogError, format_replay, read_run_log, replay_json
 from .run import GenerationRecord, Progress, RunError, RunResult, run
+from .runlog import RunLogWriter
 
 __all__ = [
-    "CacheStats", "EvaluationCache", "Evolution", "GenerationRecord", "GenerationSummary", "Progress", "RunError",
-    "RunResult", "Scored", "evolve", "front_json", "front_records", "front_table", "run",
+    "CacheStats", "EvaluationCache", "Evolution", "EvolutionSnapshot", "GenerationRecord", "GenerationSummary",
+    "Progress", "RunError", "RunLog", "RunLogError", "RunLogWriter", "RunResult", "Scored", "evolve",
+    "format_replay", "front_json", "front_records", "front_table", "read_run_log", "replay_json", "run",
 ]

@@ -46,7 +46,8 @@ from typing import Any
 from deap import base, gp, tools
 from deap.algorithms import varOr
 
-from crystalbox import ControlLaw, Evaluation, GPSettings, Problem, deap_primitive_set, law_from_deap, to_infix
+from crystalbox import (ControlLaw, Evaluation, GPSettings, Problem, deap_primitive_set, law_from_deap, law_to_deap,
+                        to_infix)
 from crystalbox.errors import ExpressionError
 from crystalbox.evaluation import costs_of
 from crystalbox.expression import TreeLimits
@@ -85,6 +86,43 @@ class Scored:
             return ("beyond_tree_limits",)
         penalty = () if self.evaluation.penalty is None else (f"penalty:{self.evaluation.penalty}",)
         return self.evaluation.flags + penalty
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class EvolutionSnapshot:
+    """An :class:`Evolution` between two generations, as plain values: enough to continue it exactly.
+
+    ``random_state`` is :func:`random.getstate`'s tuple ``(version, (625 ints), gauss_next)``;
+    ``population`` is in the evolution's order (tournament selection draws indices into it).
+    """
+
+    generation: int  # the next generation to ask for
+    done: bool
+    stopped_early: bool
+    random_state: tuple
+    population: tuple[Scored, ...]
+
+
+def check_random_state(state: object) -> tuple:
+    """``state`` as a :func:`random.setstate` tuple, validated (it comes from a file).
+
+    Raises
+    ------
+    ValueError
+        If it is not ``(3, 625 ints in [0, 2**32), None or a float)`` with the last int <= 624.
+    """
+    if not isinstance(state, (tuple, list)) or len(state) != 3:
+        raise ValueError("a random state must be [version, internal state, gauss_next]")
+    version, internal, gauss_next = state
+    if version != 3 or isinstance(version, bool):
+        raise ValueError(f"random state version must be 3, got {version!r}")
+    if (not isinstance(internal, (tuple, list)) or len(internal) != 625
+            or not all(isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 2**32 for x in internal)
+            or internal[-1] > 624):
+        raise ValueError("a random state's internal state must be 624 words in [0, 2**32) and an index <= 624")
+    if gauss_next is not None and not isinstance(gauss_next, float):
+        raise ValueError(f"gauss_next must be None or a float, got {type(gauss_next).__name__}")
+    return (3, tuple(internal), gauss_next)
 
 
 class Evolution:
@@ -225,6 +263,48 @@ class Evolution:
         self.generation += 1
         return summary
 
+    def snapshot(self) -> EvolutionSnapshot:
+        """The state between two generations (after :meth:`tell`), for the run log and :meth:`restore`.
+
+        Raises
+        ------
+        RuntimeError
+            If an ask has not been told yet (the offspring in flight are not part of a snapshot).
+        """
+        if self._offspring is not None:
+            raise RuntimeError("snapshot() between generations: tell() the last ask first")
+        return EvolutionSnapshot(generation=self.generation, done=self.done, stopped_early=self.stopped_early,
+                                 random_state=self._random_state,
+                                 population=tuple(individual.scored for individual in self.population))
+
+    @classmethod
+    def restore(cls, problem: Problem, gp_settings: GPSettings, snapshot: EvolutionSnapshot) -> Evolution:
+        """An evolution that continues exactly where ``snapshot`` was taken.
+
+        The individuals are rebuilt from their laws' tokens (the tree is the law; constants
+        live in the law, not the tree), with the costs NSGA-II used as their fitness.
+
+        Raises
+        ------
+        ValueError
+            If the random state is malformed, or a member's costs do not match the problem.
+        """
+        evolution = cls(problem, gp_settings)
+        evolution._random_state = check_random_state(snapshot.random_state)
+        n_costs = len(problem.objectives.costs)
+        population = []
+        for scored in snapshot.population:
+            if len(scored.costs) != n_costs or not all(math.isfinite(c) for c in scored.costs):
+                raise ValueError(f"a snapshot member needs {n_costs} finite costs, got {scored.costs!r}")
+            individual = evolution._individual(law_to_deap(scored.law, evolution._pset))
+            evolution._assign(individual, scored)
+            population.append(individual)
+        evolution.population = population
+        evolution.generation = snapshot.generation
+        evolution.done = snapshot.done
+        evolution.stopped_early = snapshot.stopped_early
+        return evolution
+
     def front(self) -> tuple[Scored, ...]:
         """The first non-dominated front of the population: distinct laws, sorted by costs then infix."""
         if not self.population:
@@ -252,4 +332,4 @@ def evolve(problem: Problem, gp_settings: GPSettings,
     return evolution
 
 
-__all__ = ["Evolution", "GenerationSummary", "Scored", "evolve"]
+__all__ = ["Evolution", "EvolutionSnapshot", "GenerationSummary", "Scored", "check_random_state", "evolve"]

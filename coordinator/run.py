@@ -13,7 +13,12 @@ with ``local_evaluator(problem)`` instead (no bus), the same function the worker
 Worker processes are stopped in a ``finally``: at the end, on Ctrl-C and on errors.
 
 Files written to ``out_dir``: ``front.json`` (byte-identical for the same settings),
-``front.txt`` (the table), ``logs/worker-<i>.log``.
+``front.txt`` (the table), ``logs/worker-<i>.log`` and ``run.mcap``, the run log
+(:mod:`coordinator.runlog`, ``docs/log-format.md``), flushed after every generation and
+finished in a ``finally``. ``resume=OLD/run.mcap`` continues a killed run from its last
+complete generation: the population with its costs, the random state, the generation
+counter and the cache are restored from the log, whose history is copied into the new
+log, and the front is byte-identical to the uninterrupted run's.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import os
 import subprocess
 import sys
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,7 +43,9 @@ from crystalbox.protocol import problem_hash
 
 from .cache import CacheStats, EvaluationCache
 from .evolution import Evolution, Scored
-from .front import front_json, front_table
+from .front import front_json, front_records, front_table
+from .replay import ResumeState, read_run_log, resume_state
+from .runlog import RunLogWriter, evaluation_record, generation_record, run_record
 
 logger = logging.getLogger(__name__)
 
@@ -145,7 +153,8 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
         no_workers: bool = False, progress: Callable[[Progress], None] | None = None,
         local_evaluator: Callable[[Problem], Callable[[Sequence[ControlLaw]], list[Evaluation]]] | None = None,
         dispatch_settings: DispatchSettings = DispatchSettings(),
-        on_send: Callable[[str, int], None] | None = None) -> RunResult:
+        on_send: Callable[[str, int], None] | None = None, resume: str | Path | None = None,
+        config_toml: str | None = None) -> RunResult:
     """Run the GP search of ``config`` and write its front.
 
     Parameters
@@ -172,6 +181,11 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
         ``workers.service.fast_evaluator`` (the coordinator does not import the workers).
     dispatch_settings, on_send
         Passed to the dispatcher (batching; instrumentation for tests).
+    resume
+        A killed run's ``run.mcap``: continue from its last complete generation (same
+        configuration and overrides; it may be ``out_dir/run.mcap`` itself, it is read first).
+    config_toml
+        The configuration's TOML text, recorded in the log as given (the command passes it).
 
     Returns
     -------
@@ -181,6 +195,8 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
     ------
     RunError
         If no local worker comes up within ``WORKER_START_TIMEOUT`` or all of them die.
+    coordinator.replay.RunLogError
+        If ``resume`` is not a run log of this problem with a complete generation.
     ValueError
         On an invalid override, or ``workers=0`` without ``local_evaluator``.
     """
@@ -195,6 +211,32 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
     in_process = count == 0 and not no_workers
     if in_process and local_evaluator is None:
         raise ValueError("workers=0 needs local_evaluator (e.g. workers.service.fast_evaluator)")
+    resumed = None if resume is None else resume_state(read_run_log(resume), problem, config.gp)  # before run.mcap is replaced
+    run_id = uuid.uuid4().hex
+    resumed_from = None if resumed is None else {"path": str(Path(resume).resolve()), "run_id": resumed.run_id,
+                                                  "generation": resumed.generation}
+    with RunLogWriter(out / "run.mcap", run_record(config, problem, run_id=run_id, config_toml=config_toml,
+                                                   resumed_from=resumed_from)) as log:
+        evolution, records = _run(config, problem, out, workers, count, in_process, local_evaluator, listen,
+                                  no_workers, progress, dispatch_settings, on_send, log, resumed)
+        front = evolution.front()
+        log.write("/front", {"front": front_records(front)})
+    json_path, table_path = out / "front.json", out / "front.txt"
+    json_path.write_text(front_json(front), encoding="utf-8")
+    table_path.write_text(front_table(front), encoding="utf-8")
+    return RunResult(
+        front=front, generations=tuple(records), stopped_early=evolution.stopped_early, seed=config.gp.seed,
+        evaluations=sum(r.evaluated for r in records), cache_hits=sum(r.cache_hits for r in records),
+        seconds=time.perf_counter() - started, front_json=json_path, front_table=table_path,
+    )
+
+
+def _run(config: ProblemConfig, problem: Problem, out: Path, workers: int | None, count: int, in_process: bool,
+         local_evaluator: Callable[[Problem], Callable[[Sequence[ControlLaw]], list[Evaluation]]] | None,
+         listen: str | None, no_workers: bool, progress: Callable[[Progress], None] | None,
+         dispatch_settings: DispatchSettings, on_send: Callable[[str, int], None] | None, log: RunLogWriter,
+         resumed: ResumeState | None) -> tuple[Evolution, list[GenerationRecord]]:
+    """The search with its evaluator: in process, or through the router and workers (stopped in a finally)."""
     logger.info("run of %s: seed %d, population %d, %d generations, %s", problem.name, config.gp.seed,
                 config.gp.population, config.gp.generations,
                 "in process" if in_process else "remote workers" if no_workers else f"{count} local workers")
@@ -206,7 +248,7 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
             report(len(results))
             return results
 
-        evolution, records = _search(problem, config, local, lambda: 0, progress)
+        return _search(problem, config, local, lambda: 0, progress, log, resumed)
     else:
         endpoint = listen or DEFAULT_ROUTER_ENDPOINT
         processes: list = []
@@ -242,19 +284,10 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
                         report(len(results))
                     return results
 
-                evolution, records = _search(problem, config, dispatched, lambda: len(dispatcher.workers()),
-                                             progress)
+                return _search(problem, config, dispatched, lambda: len(dispatcher.workers()), progress, log,
+                               resumed)
             finally:
                 _stop_workers(processes)
-    front = evolution.front()
-    json_path, table_path = out / "front.json", out / "front.txt"
-    json_path.write_text(front_json(front), encoding="utf-8")
-    table_path.write_text(front_table(front), encoding="utf-8")
-    return RunResult(
-        front=front, generations=tuple(records), stopped_early=evolution.stopped_early, seed=config.gp.seed,
-        evaluations=sum(r.evaluated for r in records), cache_hits=sum(r.cache_hits for r in records),
-        seconds=time.perf_counter() - started, front_json=json_path, front_table=table_path,
-    )
 
 
 def _all_dead(processes: Sequence[tuple[subprocess.Popen, object]]) -> bool:
@@ -263,17 +296,44 @@ def _all_dead(processes: Sequence[tuple[subprocess.Popen, object]]) -> bool:
 
 def _search(problem: Problem, config: ProblemConfig,
             evaluate: Callable[[Sequence[ControlLaw], Callable[[int], None]], list[Evaluation]],
-            alive: Callable[[], int], progress: Callable[[Progress], None] | None
+            alive: Callable[[], int], progress: Callable[[Progress], None] | None,
+            log: RunLogWriter | None = None, resumed: ResumeState | None = None
             ) -> tuple[Evolution, list[GenerationRecord]]:
-    """The ask/tell loop with the cache; ``evaluate(laws, report)`` calls ``report(done)`` as it goes."""
-    evolution = Evolution(problem, config.gp)
+    """The ask/tell loop with the cache; ``evaluate(laws, report)`` calls ``report(done)`` as it goes.
+
+    Each generation's evaluations and state go to ``log``, flushed once the generation is
+    told. With ``resumed``, the loop starts from its snapshot and cache, and its history is
+    first copied into ``log`` unchanged (so the new log is complete and resumable in turn).
+    """
     cache = EvaluationCache(problem_hash(problem))
     records: list[GenerationRecord] = []
+    if resumed is None:
+        evolution = Evolution(problem, config.gp)
+    else:
+        evolution = Evolution.restore(problem, config.gp, resumed.snapshot)
+        logged = {(law.tokens, law.constants): evaluation for law, evaluation in resumed.evaluations}
+        cache.evaluate([law for law, _ in resumed.evaluations],
+                       lambda fresh: [logged[(law.tokens, law.constants)] for law in fresh])
+        for message in resumed.history:
+            if log is not None:
+                log.write_bytes(message.topic, message.data, log_time=message.log_time,
+                                publish_time=message.publish_time)
+            if message.topic == "/generation":
+                r = message.record
+                records.append(GenerationRecord(generation=r["generation"], asked=r["asked"],
+                                                cache_hits=r["cache_hits"], evaluated=r["evaluated"],
+                                                best_first_cost=float(r["best_first_cost"]),
+                                                front_size=r["front_size"], seconds=r["seconds"]))
+        if log is not None:
+            log.end_generation()
+        logger.info("resumed after generation %d: %d evaluations cached", resumed.generation, len(cache))
     best: float | None = None
     while not evolution.done:
         generation_started = time.perf_counter()
+        generation = evolution.generation
         laws = evolution.ask()
-        misses = len({(law.tokens, law.constants) for law in laws} - cache.seen(laws))
+        seen = cache.seen(laws)
+        misses = len({(law.tokens, law.constants) for law in laws} - seen)
         hits = len(laws) - misses
 
         def report(done: int, *, generation: int = evolution.generation, total: int = len(laws),
@@ -291,10 +351,30 @@ def _search(problem: Problem, config: ProblemConfig,
         record = _record(summary.generation, stats, summary.best_first_cost, summary.front_size,
                          time.perf_counter() - generation_started)
         records.append(record)
+        if log is not None:
+            _log_generation(log, generation, laws, evaluations, seen, evolution, record, summary.penalised_unsent)
         logger.info("generation %d: %d laws, %d evaluated, cache hit rate %.0f %%, best Γ1 %.6g, front %d, %.1f s",
                     record.generation, record.asked, record.evaluated, 100 * record.hit_rate,
                     record.best_first_cost, record.front_size, record.seconds)
     return evolution, records
+
+
+def _log_generation(log: RunLogWriter, generation: int, laws: Sequence[ControlLaw],
+                    evaluations: Sequence[Evaluation], seen: set[tuple], evolution: Evolution,
+                    record: GenerationRecord, penalised_unsent: int) -> None:
+    """One generation's /evaluation messages and its /generation message, then a flush."""
+    first: set[tuple] = set()
+    for candidate, (law, evaluation) in enumerate(zip(laws, evaluations, strict=True)):
+        key = (law.tokens, law.constants)
+        # The same accounting as EvaluationCache: a repeat within the batch is a hit too.
+        log.write("/evaluation", evaluation_record(generation=generation, candidate=candidate, sent=law,
+                                                    evaluation=evaluation, cache_hit=key in seen or key in first))
+        first.add(key)
+    log.write("/generation", generation_record(
+        generation=generation, asked=record.asked, cache_hits=record.cache_hits, evaluated=record.evaluated,
+        penalised_unsent=penalised_unsent, seconds=record.seconds, snapshot=evolution.snapshot(),
+        front=evolution.front()))
+    log.end_generation()
 
 
 def _record(generation: int, stats: CacheStats, best: float, front_size: int, seconds: float) -> GenerationRecord:

@@ -13,6 +13,8 @@ Sub-commands
     The averaged prediction against a full simulation at each point.
 ``run CONFIG``
     The GP search: embedded router, local workers, the final front (``front.json``).
+``replay RUN.mcap``
+    A run log's settings, generations and front (``--resume`` on ``run`` continues it).
 ``worker --connect ENDPOINT [--procs N]``, ``router --listen ENDPOINT``
     The bus: evaluation processes and a standalone Zenoh router;
     ``evaluate --connect ENDPOINT`` evaluates through them.
@@ -32,7 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from analysis import analyze, validate
-from coordinator import Progress
+from coordinator import Progress, RunLogError, format_replay, read_run_log, replay_json
 from coordinator import run as run_search
 from workers.fast import FastEvaluator, warm_up
 from workers.service import fast_evaluator, run_workers
@@ -102,7 +104,19 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--listen", metavar="ENDPOINT", help=f"embedded router endpoint (default {DEFAULT_ROUTER_ENDPOINT})")
     rn.add_argument("--no-workers", action="store_true", help="start no local worker; wait for remote ones")
     rn.add_argument("--measure", choices=[m.value for m in FrequencyMeasure], help="override measure.kind")
+    rn.add_argument("--resume", metavar="RUN.mcap",
+                    help="continue a killed run from its last complete generation (same config and overrides)")
     rn.set_defaults(handler=_run_command)
+
+    rp = commands.add_parser(
+        "replay", help="summarise a run log",
+        description="Print a run's settings, a per-generation table and the final front from its MCAP log "
+        "(a log cut short by a crash is read up to its last complete generation).",
+    )
+    rp.add_argument("run_log", metavar="RUN.mcap")
+    rp.add_argument("--generation", type=int, metavar="G", help="show generation G's front")
+    rp.add_argument("--json", action="store_true", help="print one JSON object")
+    rp.set_defaults(handler=_replay_command)
 
     wo = commands.add_parser(
         "worker",
@@ -333,15 +347,28 @@ def _run_command(args: argparse.Namespace) -> int:
     result = run_search(
         config, out_dir=out, workers=args.workers, population=args.population, generations=args.generations,
         seed=args.seed, listen=args.listen, no_workers=args.no_workers, progress=_show_progress,
-        local_evaluator=fast_evaluator,
+        local_evaluator=fast_evaluator, resume=args.resume,
+        config_toml=Path(args.config).read_text(encoding="utf-8"),
     )
     print(file=sys.stderr)
     print(result.front_table.read_text(), end="")
     print(
         f"{len(result.generations)} generation(s), {result.evaluations} evaluations, {result.cache_hits} cache hits, "
         f"{result.seconds:.1f} s{' (stopped early: target reached)' if result.stopped_early else ''}; "
-        f"front written to {result.front_json}"
+        f"front written to {result.front_json}, log to {result.front_json.with_name('run.mcap')}"
     )
+    return 0
+
+
+def _replay_command(args: argparse.Namespace) -> int:
+    log = read_run_log(args.run_log)
+    if args.json:
+        print(json.dumps(replay_json(log), indent=1))
+        return 0
+    try:
+        print(format_replay(log, generation=args.generation), end="")
+    except ValueError as error:
+        raise RunLogError(str(error)) from None
     return 0
 
 
@@ -363,7 +390,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     try:
         return args.handler(args)
-    except CrystalboxError as error:
+    except (CrystalboxError, OSError) as error:
         print(f"crystalbox: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

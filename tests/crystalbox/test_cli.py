@@ -144,3 +144,20 @@ def test_evaluate_through_router_and_workers_prints_the_local_output(short_sync)
             if process.poll() is None:
                 process.kill()
                 process.wait(timeout=30)
+
+
+def test_run_writes_a_front_and_a_log_that_replay_reads(short_sync, tmp_path):
+    out = tmp_path / "run"
+    result = run("run", str(short_sync), "--workers", "0", "--population", "16", "--generations", "2",
+                 "--seed", "5", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    front = json.loads((out / "front.json").read_text())
+    assert front and all(set(m) >= {"law", "tree", "length", "constants", "costs", "flags"} for m in front)
+    replay = run("replay", str(out / "run.mcap"), "--json")
+    assert replay.returncode == 0, replay.stderr
+    log = json.loads(replay.stdout)
+    assert [m["law"] for m in log["front"]] == [m["law"] for m in front]
+    text = run("replay", str(out / "run.mcap"))
+    assert "final front" in text.stdout
+    missing = run("replay", str(tmp_path / "nothing.mcap"))
+    assert missing.returncode == 2 and missing.stderr.startswith("crystalbox: error:")
