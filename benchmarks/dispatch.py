@@ -26,6 +26,7 @@ from crystalbox import Problem, load_config
 from crystalbox.bus import Bus, free_tcp_endpoint
 from crystalbox.corpus import random_laws
 from crystalbox.dispatch import Dispatcher, DispatchSettings
+from crystalbox.processes import stop_processes
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -45,14 +46,7 @@ def workers(endpoint: str, count: int, evaluator: str) -> Iterator[list[str]]:
     try:
         yield names
     finally:
-        for process in processes:
-            process.terminate()
-        for process in processes:
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
+        stop_processes(processes, 10.0)
 
 
 def timed(bus: Bus, problem: Problem, laws: list, names: list[str], settings: DispatchSettings) -> float:

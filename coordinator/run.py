@@ -39,6 +39,7 @@ from crystalbox.bus import DEFAULT_ROUTER_ENDPOINT, Bus
 from crystalbox.config import search_problem
 from crystalbox.dispatch import Dispatcher, DispatchSettings
 from crystalbox.errors import CrystalboxError
+from crystalbox.processes import stop_processes
 from crystalbox.protocol import problem_hash
 
 from .cache import CacheStats, EvaluationCache
@@ -124,16 +125,8 @@ def _spawn_workers(count: int, connect: str, log_dir: Path) -> list[tuple[subpro
 
 
 def _stop_workers(started: Sequence[tuple[subprocess.Popen, object]]) -> None:
-    for process, _log in started:
-        if process.poll() is None:
-            process.terminate()  # SIGTERM: the worker withdraws its token and closes its session
-    for process, log in started:
-        try:
-            process.wait(timeout=WORKER_STOP_TIMEOUT)
-        except subprocess.TimeoutExpired:
-            logger.warning("worker %d did not stop in %.0f s: killing it", process.pid, WORKER_STOP_TIMEOUT)
-            process.kill()
-            process.wait()
+    stop_processes([process for process, _log in started], WORKER_STOP_TIMEOUT)
+    for _process, log in started:
         log.close()
 
 

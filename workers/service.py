@@ -31,6 +31,7 @@ from crystalbox.bus import WORKER_LEASE_MS, Bus, Incoming
 from crystalbox.errors import ProtocolError
 from crystalbox.evaluation import costs_of
 from crystalbox.keys import check_worker_id, eval_key, problem_key, worker_token_key
+from crystalbox.processes import stop_processes
 from crystalbox.protocol import (
     CandidateResult,
     ErrorCode,
@@ -255,15 +256,7 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
     try:
         return max(abs(child.wait()) for child in children)
     finally:
-        for child in children:
-            if child.poll() is None:
-                child.terminate()
-        for child in children:
-            try:
-                child.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+        stop_processes(children, 10.0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
