@@ -8,12 +8,21 @@ the edge that hosts the router, starts workers and writes the front.
 from .cache import CacheStats, EvaluationCache
 from .evolution import Evolution, EvolutionSnapshot, GenerationSummary, Scored, evolve
 from .front import front_json, front_records, front_table
-from .replay import RunLog, RunLogError, format_replay, read_run_log, replay_json
+from .replay import (
+    RunLog,
+    RunLogError,
+    format_replay,
+    front_publication,
+    publish_replay,
+    read_run_log,
+    replay_json,
+)
 from .run import GenerationRecord, Progress, RunError, RunResult, run
 from .runlog import RunLogWriter
 
 __all__ = [
     "CacheStats", "EvaluationCache", "Evolution", "EvolutionSnapshot", "GenerationRecord", "GenerationSummary",
     "Progress", "RunError", "RunLog", "RunLogError", "RunLogWriter", "RunResult", "Scored", "evolve",
-    "format_replay", "front_json", "front_records", "front_table", "read_run_log", "replay_json", "run",
+    "format_replay", "front_json", "front_publication", "front_records", "front_table", "publish_replay",
+    "read_run_log", "replay_json", "run",
 ]

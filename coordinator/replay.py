@@ -6,51 +6,44 @@
     print(format_replay(log))                 # one row per generation, then the front
     print(format_replay(log, generation=2))   # generation 2's front and statistics
     json.dumps(replay_json(log))
+    publish_replay(log, "tcp/127.0.0.1:7447")  # the final front on the bus, as if the run had just ended
 
-The file is read front to back with MCAP's non-seeking reader, which needs neither the
-summary nor the footer: a killed run's log is read up to its last complete record, and
-only generations whose ``/generation`` message was written count (the evaluations of a
-generation in progress are dropped). Nothing read is unpickled or evaluated; laws are
-rebuilt with :func:`~crystalbox.expression.law_from_wire` and the random state is checked.
+The file is read front to back with MCAP's stream reader (:func:`crystalbox.runlog.read_log`),
+which needs neither the summary nor the footer: a killed run's log is read up to its last
+complete record, and only generations whose ``/generation`` message was written count
+(the evaluations of a generation in progress are dropped). ``analysis.mcap`` beside the
+log is read too when present. Nothing read is unpickled or evaluated; laws are rebuilt
+with :func:`~crystalbox.expression.law_from_wire` and the random state is checked.
 """
 
 from __future__ import annotations
 
-import json
 import logging
-import struct
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import zstandard
-from mcap.exceptions import McapError
-from mcap.reader import NonSeekingReader
-
 from crystalbox import ControlLaw, Evaluation, GPSettings, Problem, law_from_wire
+from crystalbox.bus import Bus
+from crystalbox.dispatch import publish_front
 from crystalbox.errors import CrystalboxError
-from crystalbox.protocol import problem_hash
+from crystalbox.protocol import FrontPublication, FrontReceipt, FrontSource, problem_from_wire, problem_hash
+from crystalbox.runlog import (
+    LoggedMessage,
+    LogKind,
+    RunLogError,
+    analysis_log_path,
+    from_number,
+    read_analysis_log,
+    read_log,
+)
 
 from .evolution import EvolutionSnapshot, check_random_state
-from .runlog import LOG_LIMITS, SCHEMAS, evaluation_from_fields, from_number, member_from_record, plain
+from .runlog import LOG_LIMITS, evaluation_from_fields, member_from_record, plain
 
 logger = logging.getLogger(__name__)
-
-
-class RunLogError(CrystalboxError):
-    """A run log cannot be read: not MCAP, no /run message, or a record that breaks its schema."""
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class LoggedMessage:
-    """One message as stored: channel, decoded JSON, the bytes, log and publish time (ns)."""
-
-    topic: str
-    record: Mapping[str, Any]
-    data: bytes
-    log_time: int
-    publish_time: int
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -68,6 +61,8 @@ class GenerationRow:
     front_size: int
     seconds: float
     front: tuple[tuple[str, tuple[float, ...]], ...]  # (infix, costs) of the generation's front
+    workers: int | None  # workers live when the generation was told (from /worker events); None in process
+    workers_lost: int  # workers lost with work in flight during the generation
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -80,6 +75,9 @@ class RunLog:
     front: tuple[Mapping[str, Any], ...] | None  # /front (front.json's records); None if the run did not finish
     messages: tuple[LoggedMessage, ...]  # the complete messages, in file order
     truncated: bool  # the file ended before its footer (a killed run)
+    trajectories: tuple[Mapping[str, Any], ...] = ()  # /trajectory records (msgpack, decoded)
+    analysis: tuple[Mapping[str, Any], ...] = ()  # /analysis records of analysis.mcap beside the log, if any
+    analysis_path: Path | None = None  # that file, if it was there
 
     @property
     def run_id(self) -> str:
@@ -102,51 +100,13 @@ class RunLog:
         return sum(row.cache_hits for row in self.generations)
 
 
-def _check(record: object, topic: str) -> Mapping[str, Any]:
-    if not isinstance(record, dict):
-        raise RunLogError(f"{topic}: a message must be a JSON object")
-    missing = [key for key in SCHEMAS[topic]["required"] if key not in record]
-    if missing:
-        raise RunLogError(f"{topic}: message lacks {', '.join(missing)}")
-    return record
-
-
-def _messages(path: Path) -> tuple[list[LoggedMessage], bool]:
-    """Every readable message of the file in order, and whether the file was cut short."""
-    messages: list[LoggedMessage] = []
-    truncated = False
-    with open(path, "rb") as stream:
-        reader = NonSeekingReader(stream)
-        try:
-            for _schema, channel, message in reader.iter_messages(log_time_order=False):
-                if channel.topic not in SCHEMAS:
-                    continue  # a channel of a later format version: not ours to judge
-                try:
-                    record = json.loads(message.data)
-                except (UnicodeDecodeError, json.JSONDecodeError) as error:
-                    raise RunLogError(f"{path}: {channel.topic} message is not JSON: {error}") from None
-                messages.append(LoggedMessage(topic=channel.topic, record=_check(record, channel.topic),
-                                              data=bytes(message.data), log_time=message.log_time,
-                                              publish_time=message.publish_time))
-        except McapError as error:  # end of file mid-record, or no footer: a killed run
-            if not messages:
-                raise RunLogError(f"{path} is not a readable run log: {error}") from None
-            truncated = True
-        except (struct.error, zstandard.ZstdError, ValueError) as error:
-            if not messages:
-                raise RunLogError(f"{path} is not a readable run log: {error}") from None
-            logger.warning("%s: unreadable tail (%s); reading what precedes it", path, error)
-            truncated = True
-    return messages, truncated
-
-
 def _complete(messages: Sequence[LoggedMessage]) -> list[LoggedMessage]:
     """The messages up to the last /generation (or /front): a generation in progress is dropped."""
     last = max((i for i, m in enumerate(messages) if m.topic in ("/generation", "/front")), default=0)
     return list(messages[:last + 1])
 
 
-def _row(record: Mapping[str, Any], evaluations: int) -> GenerationRow:
+def _row(record: Mapping[str, Any], evaluations: int, workers: int | None, lost: int) -> GenerationRow:
     where = f"/generation {record.get('generation')}"
     population = record["population"]
     front = tuple((str(population[i]["infix"]), tuple(from_number(c, where) for c in population[i]["costs"]))
@@ -157,39 +117,63 @@ def _row(record: Mapping[str, Any], evaluations: int) -> GenerationRow:
         penalised_unsent=int(record["penalised_unsent"]),
         best_first_cost=from_number(record["best_first_cost"], where),
         best_costs=tuple(from_number(c, where) for c in record["best_costs"]), front_size=int(record["front_size"]),
-        seconds=float(record["seconds"]), front=front)
+        seconds=float(record["seconds"]), front=front, workers=workers, workers_lost=lost)
 
 
-def read_run_log(path: str | Path) -> RunLog:
-    """Read a run log, complete or cut short by a kill.
+def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
+    """Read a run log, complete or cut short by a kill, and ``analysis.mcap`` beside it if present.
 
     Raises
     ------
     RunLogError
-        If the file is not an MCAP run log, has no /run message first, or a message lacks a required key.
+        If the file is not MCAP, not a crystalbox run log, of another format version, has
+        no /run message first, or a message lacks a required key (also for ``analysis.mcap``).
     OSError
         If the file cannot be opened.
     """
     path = Path(path)
-    messages, truncated = _messages(path)
+    contents = read_log(path, LogKind.RUN)
+    messages = list(contents.messages)
     if not messages or messages[0].topic != "/run":
         raise RunLogError(f"{path}: the first message must be /run")
     messages = _complete(messages)
     counts: dict[int, int] = {}
     rows = []
     front = None
+    live: set[str] = set()
+    seen_workers = False
+    lost = 0
     try:
         for message in messages:
+            record = message.record
             if message.topic == "/evaluation":
-                counts[int(message.record["generation"])] = counts.get(int(message.record["generation"]), 0) + 1
+                counts[int(record["generation"])] = counts.get(int(record["generation"]), 0) + 1
+            elif message.topic == "/worker":
+                seen_workers = True
+                if record["kind"] == "join":
+                    live.add(str(record["worker"]))
+                elif record["kind"] in ("leave", "lost"):
+                    live.discard(str(record["worker"]))
+                    lost += record["kind"] == "lost"
             elif message.topic == "/generation":
-                rows.append(_row(message.record, counts.get(int(message.record["generation"]), 0)))
+                workers = record.get("workers")
+                if workers is None and seen_workers:
+                    workers = len(live)
+                rows.append(_row(record, counts.get(int(record["generation"]), 0),
+                                 None if workers is None else int(workers), lost))
+                lost = 0
             elif message.topic == "/front":
-                front = tuple(message.record["front"])
+                front = tuple(record["front"])
     except (KeyError, IndexError, TypeError, ValueError) as error:
         raise RunLogError(f"{path}: malformed message: {error!r}"[:300]) from None
+    found = analysis_log_path(path)
+    records: tuple[Mapping[str, Any], ...] = ()
+    if analysis and found.exists() and found.resolve() != path.resolve():
+        records = read_analysis_log(found)
     return RunLog(path=path, run=messages[0].record, generations=tuple(rows), front=front,
-                  messages=tuple(messages), truncated=truncated)
+                  messages=tuple(messages), truncated=contents.truncated,
+                  trajectories=tuple(m.record for m in messages if m.topic == "/trajectory"),
+                  analysis=records, analysis_path=found if analysis and found.exists() else None)
 
 
 # ----------------------------------------------------------------------------- summaries
@@ -224,15 +208,29 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
                          f"front {row.front_size}", "costs  law"]
         lines += [f"{', '.join(map(_cost, costs))}  {infix}" for infix, costs in row.front]
         return "\n".join(lines) + "\n"
-    table = [("generation", "evaluations", "evaluated", "cache hits", "best Γ1", "front", "seconds")]
+    table = [("generation", "evaluations", "evaluated", "cache hits", "best Γ1", "front", "workers", "seconds")]
     table += [(str(r.generation), str(r.evaluations), str(r.evaluated), str(r.cache_hits), _cost(r.best_first_cost),
-               str(r.front_size), f"{r.seconds:.2f}") for r in log.generations]
+               str(r.front_size), "-" if r.workers is None else str(r.workers) + (
+                   f" ({r.workers_lost} lost)" if r.workers_lost else ""), f"{r.seconds:.2f}")
+              for r in log.generations]
     widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
     lines = [header] + ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in table]
     if log.front is not None:
         lines.append("final front:")
         lines += [f"  {', '.join(map(_cost, (from_number(c, 'front') for c in m['costs'])))}  {m['law']}"
                   for m in log.front]
+    if log.trajectories:
+        lines.append(f"trajectories of {len(log.trajectories)} front law(s), {log.trajectories[0]['points']} of "
+                     f"{log.trajectories[0]['samples']} samples each (/trajectory)")
+    if log.analysis_path is not None:
+        lines.append(f"analysis ({log.analysis_path}): {len(log.analysis)} law(s)")
+        for record in log.analysis:
+            simplified = (record.get("simplified") or {}).get("infix")
+            critical = "; ".join(f"{c['parameter']} = {_cost(from_number(c['value'], 'critical value'))}: "
+                                 f"{c['meaning']}" for c in record.get("critical_values") or ())
+            lines.append(f"  [{record['status']}] {record['law']['infix']}"
+                         + (f" = {simplified}" if simplified else "") + (f"; {critical}" if critical else "")
+                         + (f"; report {record['report']}" if record.get("report") else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -246,10 +244,74 @@ def replay_json(log: RunLog) -> dict:
                          "evaluated": r.evaluated, "cache_hits": r.cache_hits,
                          "penalised_unsent": r.penalised_unsent,
                          "best_first_cost": r.best_first_cost, "best_costs": list(r.best_costs),
-                         "front_size": r.front_size, "seconds": r.seconds} for r in log.generations],
+                         "front_size": r.front_size, "workers": r.workers, "workers_lost": r.workers_lost,
+                         "seconds": r.seconds} for r in log.generations],
         "evaluations": log.evaluations, "cache_hits": log.cache_hits,
         "front": None if log.front is None else list(log.front),
+        "trajectories": [{"index": t["index"], "law": t["law"], "status": t["status"], "points": t["points"],
+                          "samples": t["samples"]} for t in log.trajectories],
+        "analysis_path": None if log.analysis_path is None else str(log.analysis_path),
+        "analysis": [dict(record) for record in log.analysis],
     }
+
+
+# ------------------------------------------------------------------------------ publish
+
+
+def front_publication(log: RunLog, source: FrontSource = FrontSource.REPLAY) -> FrontPublication:
+    """The final front of a finished log as a :class:`FrontPublication` (its laws validated).
+
+    Raises
+    ------
+    RunLogError
+        If the run did not finish (no /front) or its records do not rebuild.
+    """
+    if log.front is None:
+        raise RunLogError(f"{log.path}: the run did not finish, there is no final front to publish "
+                          f"(resume it with `crystalbox run --resume {log.path}`)")
+    try:
+        problem = problem_from_wire(log.settings["search_problem"])
+        laws = [(law_from_wire(record["tree"], problem.primitives, LOG_LIMITS),
+                 [from_number(c, "/front costs") for c in record["costs"]], [str(f) for f in record["flags"]])
+                for record in log.front]
+    except (CrystalboxError, KeyError, TypeError, ValueError) as error:
+        if isinstance(error, RunLogError):
+            raise
+        raise RunLogError(f"{log.path}: cannot rebuild the front: {error}"[:300]) from None
+    if problem_hash(problem) != log.run["problem_hash"]:
+        raise RunLogError(f"{log.path}: the logged problem does not hash to the logged problem_hash")
+    generation = log.generations[-1].generation if log.generations else -1
+    return FrontPublication.of(run_id=log.run_id, problem=problem, generation=generation, source=source,
+                               laws=laws, run_log=str(Path(log.path).resolve()))
+
+
+def publish_replay(log: RunLog, connect: str, *, namespace: str = "", timeout: float = 5.0,
+                   connect_timeout: float = 30.0) -> tuple[FrontReceipt, ...]:
+    """Re-publish a log's final front on the bus (``crystalbox replay --publish --connect``).
+
+    Opens a client session of the router at ``connect`` (waiting up to ``connect_timeout``
+    seconds for it), pushes the front as if the run had just ended (``source = replay``)
+    and returns the receipts of the receivers (the analysis service) that took it, waiting
+    up to ``timeout`` seconds for them.
+
+    Raises
+    ------
+    RunLogError
+        As :func:`front_publication`.
+    crystalbox.bus.BusConnectError
+        If no session of the router opens within ``connect_timeout``.
+    """
+    publication = front_publication(log)
+    give_up = threading.Event()
+    timer = threading.Timer(connect_timeout, give_up.set)
+    timer.daemon = True
+    timer.start()
+    try:
+        bus = Bus.client(connect, give_up=give_up)
+    finally:
+        timer.cancel()
+    with bus:
+        return publish_front(bus, publication, namespace=namespace, timeout=timeout)
 
 
 # ------------------------------------------------------------------------------ resume
@@ -263,7 +325,7 @@ class ResumeState:
     generation: int  # the last complete generation
     snapshot: EvolutionSnapshot
     evaluations: tuple[tuple[ControlLaw, Evaluation], ...]  # (law as sent, evaluation), cache misses in order
-    history: tuple[LoggedMessage, ...]  # /evaluation and /generation messages up to ``generation``
+    history: tuple[LoggedMessage, ...]  # /worker, /evaluation and /generation messages up to ``generation``
 
 
 def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> ResumeState:
@@ -302,10 +364,10 @@ def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> Resu
         if isinstance(error, RunLogError):
             raise
         raise RunLogError(f"{log.path}: cannot resume from it: {error!r}"[:300]) from None
-    history = tuple(m for m in log.messages if m.topic in ("/evaluation", "/generation"))
+    history = tuple(m for m in log.messages if m.topic in ("/worker", "/evaluation", "/generation"))
     return ResumeState(run_id=log.run_id, generation=int(last["generation"]), snapshot=snapshot,
                        evaluations=tuple(evaluations), history=history)
 
 
 __all__ = ["GenerationRow", "LoggedMessage", "ResumeState", "RunLog", "RunLogError", "format_replay",
-           "read_run_log", "replay_json", "resume_state"]
+           "front_publication", "publish_replay", "read_run_log", "replay_json", "resume_state"]

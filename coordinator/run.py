@@ -19,10 +19,19 @@ finished in a ``finally``. ``resume=OLD/run.mcap`` continues a killed run from i
 complete generation: the population with its costs, the random state, the generation
 counter and the cache are restored from the log, whose history is copied into the new
 log, and the front is byte-identical to the uninterrupted run's.
+
+As the search ends, with ``trajectory_function`` given, each final-front law's x(t),
+ẋ(t) and r(t) go to ``/trajectory`` (computed here, in the coordinator process, by the
+injected function: the coordinator does not import the workers); dispatcher events go
+to ``/worker`` as they happen. A run over the bus then publishes its final front on
+``crystalbox/front`` (:func:`crystalbox.dispatch.publish_front`) before the router closes,
+so that a running analysis service picks it up.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import logging
 import os
@@ -37,16 +46,24 @@ from pathlib import Path
 from crystalbox import ControlLaw, Evaluation, Problem, ProblemConfig
 from crystalbox.bus import DEFAULT_ROUTER_ENDPOINT, Bus
 from crystalbox.config import search_problem
-from crystalbox.dispatch import Dispatcher, DispatchSettings
+from crystalbox.dispatch import Dispatcher, DispatchSettings, WorkerEvent, publish_front
 from crystalbox.errors import CrystalboxError
 from crystalbox.processes import stop_processes
-from crystalbox.protocol import problem_hash
+from crystalbox.protocol import FrontPublication, FrontReceipt, FrontSource, problem_hash
 
 from .cache import CacheStats, EvaluationCache
 from .evolution import Evolution, Scored
 from .front import front_json, front_records, front_table
 from .replay import ResumeState, read_run_log, resume_state
-from .runlog import RunLogWriter, evaluation_record, generation_record, run_record
+from .runlog import (
+    RunLogWriter,
+    TrajectoryLike,
+    evaluation_record,
+    generation_record,
+    run_record,
+    trajectory_records,
+    worker_record,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -55,6 +72,11 @@ WORKER_START_TIMEOUT = 60.0  # a cold numba cache compiles for ~7 s per process;
 WORKER_STOP_TIMEOUT = 10.0
 PROGRESS_CHUNKS = 4  # a generation is dispatched in this many slices, with a progress report after each
 MIN_SLICE = 64
+TRAJECTORY_POINTS = 2000  # samples of each final-front law's trajectory kept in /trajectory
+PREVIEW_POINTS = 200  # and in /trajectory/preview
+PUBLISH_TIMEOUT = 5.0  # seconds to wait for receivers' receipts of the final front
+
+TrajectoryFunction = Callable[[Problem], Callable[[ControlLaw], TrajectoryLike]]
 
 
 class RunError(CrystalboxError):
@@ -104,6 +126,9 @@ class RunResult:
     seconds: float
     front_json: Path
     front_table: Path
+    run_log: Path | None  # run.mcap, or None with log=False
+    log_seconds: float = 0.0  # spent building and writing the log (trajectories included), on the run's thread
+    receipts: tuple[FrontReceipt, ...] = ()  # receivers that took the published front (runs over the bus)
 
 
 def _spawn_workers(count: int, connect: str, log_dir: Path) -> list[tuple[subprocess.Popen, object]]:
@@ -147,7 +172,9 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
         local_evaluator: Callable[[Problem], Callable[[Sequence[ControlLaw]], list[Evaluation]]] | None = None,
         dispatch_settings: DispatchSettings = DispatchSettings(),
         on_send: Callable[[str, int], None] | None = None, resume: str | Path | None = None,
-        config_toml: str | None = None) -> RunResult:
+        config_toml: str | None = None, trajectory_function: TrajectoryFunction | None = None,
+        trajectory_points: int = TRAJECTORY_POINTS, preview_points: int = PREVIEW_POINTS,
+        log: bool = True, publish: bool = True) -> RunResult:
     """Run the GP search of ``config`` and write its front.
 
     Parameters
@@ -179,6 +206,18 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
         configuration and overrides; it may be ``out_dir/run.mcap`` itself, it is read first).
     config_toml
         The configuration's TOML text, recorded in the log as given (the command passes it).
+    trajectory_function
+        ``problem -> trajectory(law)``: the final front's trajectories for ``/trajectory``
+        (the command passes ``workers.fast.fast_trajectory``; None logs none). It is
+        called in a background thread as the run starts; the function it returns must be
+        thread-safe (the front's trajectories are computed concurrently).
+    trajectory_points, preview_points
+        Samples kept per trajectory in ``/trajectory`` and in ``/trajectory/preview``.
+    log
+        Write ``run.mcap`` (False: none, for measuring the logging overhead).
+    publish
+        A run over the bus publishes its final front on ``crystalbox/front`` as it ends
+        (a :class:`~crystalbox.protocol.FrontPublication`; the analysis service takes it).
 
     Returns
     -------
@@ -204,32 +243,102 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
     in_process = count == 0 and not no_workers
     if in_process and local_evaluator is None:
         raise ValueError("workers=0 needs local_evaluator (e.g. workers.service.fast_evaluator)")
-    resumed = None if resume is None else resume_state(read_run_log(resume), problem, config.gp)  # before run.mcap is replaced
+    # Read before run.mcap is replaced (resume may be out_dir/run.mcap itself).
+    resumed = None if resume is None else resume_state(read_run_log(resume, analysis=False), problem, config.gp)
+    for name, value in (("trajectory_points", trajectory_points), ("preview_points", preview_points)):
+        if value < 2:
+            raise ValueError(f"{name} must be >= 2, got {value}")
     run_id = uuid.uuid4().hex
     resumed_from = None if resumed is None else {"path": str(Path(resume).resolve()), "run_id": resumed.run_id,
                                                   "generation": resumed.generation}
-    with RunLogWriter(out / "run.mcap", run_record(config, problem, run_id=run_id, config_toml=config_toml,
-                                                   resumed_from=resumed_from)) as log:
+    log_path = out / "run.mcap" if log else None
+    # Prepared in the background (a kernel load takes a while), overlapping the search.
+    preparing = None
+    if log_path is not None and trajectory_function is not None:
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="trajectories")
+        preparing = pool.submit(trajectory_function, problem)
+        pool.shutdown(wait=False)
+    writer = contextlib.nullcontext(None) if log_path is None else RunLogWriter(log_path, run_record(
+        config, problem, run_id=run_id, config_toml=config_toml, resumed_from=resumed_from))
+    receipts: tuple[FrontReceipt, ...] = ()
+    with writer as log_writer:
+        def finish(evolution: Evolution, records: Sequence[GenerationRecord], bus: Bus | None) -> None:
+            nonlocal receipts
+            front = evolution.front()
+            if log_writer is not None:
+                with log_writer.timed():
+                    if preparing is not None:
+                        _log_trajectories(log_writer, front, run_id, preparing.result(), trajectory_points,
+                                          preview_points)
+                    log_writer.write("/front", {"front": front_records(front)})
+            if bus is not None and publish:
+                publication = FrontPublication.of(
+                    run_id=run_id, problem=problem, generation=records[-1].generation if records else -1,
+                    source=FrontSource.RUN, run_log=None if log_path is None else str(log_path.resolve()),
+                    laws=[(m.law, m.costs, () if m.evaluation is None else m.evaluation.flags) for m in front])
+                try:
+                    receipts = publish_front(bus, publication, timeout=PUBLISH_TIMEOUT)
+                except Exception as error:  # the front is on disk either way; a bus failure must not lose it
+                    logger.warning("publishing the final front failed: %s", error)
+
         evolution, records = _run(config, problem, out, workers, count, in_process, local_evaluator, listen,
-                                  no_workers, progress, dispatch_settings, on_send, log, resumed)
+                                  no_workers, progress, dispatch_settings, on_send, log_writer, resumed, finish)
         front = evolution.front()
-        log.write("/front", {"front": front_records(front)})
     json_path, table_path = out / "front.json", out / "front.txt"
     json_path.write_text(front_json(front), encoding="utf-8")
     table_path.write_text(front_table(front), encoding="utf-8")
     return RunResult(
         front=front, generations=tuple(records), stopped_early=evolution.stopped_early, seed=config.gp.seed,
         evaluations=sum(r.evaluated for r in records), cache_hits=sum(r.cache_hits for r in records),
-        seconds=time.perf_counter() - started, front_json=json_path, front_table=table_path,
+        seconds=time.perf_counter() - started, front_json=json_path, front_table=table_path, run_log=log_path,
+        receipts=receipts, log_seconds=0.0 if log_writer is None else log_writer.seconds,
     )
+
+
+def _log_trajectories(log: RunLogWriter, front: Sequence[Scored], run_id: str,
+                      trajectory: Callable[[ControlLaw], TrajectoryLike], points: int, preview_points: int) -> None:
+    """/trajectory and /trajectory/preview for each law of the final front (fitted constants).
+
+    The simulations run on one thread per core (a trajectory function must be thread-safe;
+    the compiled kernel releases the GIL); the records are written in front order.
+    """
+    started = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(min(len(front), os.cpu_count() or 1) or 1,
+                                               thread_name_prefix="trajectories") as pool:
+        trajectories = list(pool.map(trajectory, [member.law for member in front]))
+    for index, (member, simulated) in enumerate(zip(front, trajectories, strict=True)):
+        full, preview = trajectory_records(run_id=run_id, index=index, law=member.law, trajectory=simulated,
+                                           points=points, preview_points=preview_points)
+        log.write("/trajectory", full)
+        log.write("/trajectory/preview", preview)
+    logger.info("trajectories of %d front law(s) logged in %.2f s", len(front), time.perf_counter() - started)
+
+
+class _WorkerLog:
+    """The dispatcher's worker events into /worker, stamped with the generation in progress."""
+
+    def __init__(self, log: RunLogWriter | None) -> None:
+        self.log = log
+        self.generation: int | None = None
+
+    def __call__(self, event: WorkerEvent) -> None:
+        if self.log is not None:
+            with self.log.timed():
+                self.log.write("/worker", worker_record(event, self.generation), log_time=event.time)
 
 
 def _run(config: ProblemConfig, problem: Problem, out: Path, workers: int | None, count: int, in_process: bool,
          local_evaluator: Callable[[Problem], Callable[[Sequence[ControlLaw]], list[Evaluation]]] | None,
          listen: str | None, no_workers: bool, progress: Callable[[Progress], None] | None,
-         dispatch_settings: DispatchSettings, on_send: Callable[[str, int], None] | None, log: RunLogWriter,
-         resumed: ResumeState | None) -> tuple[Evolution, list[GenerationRecord]]:
-    """The search with its evaluator: in process, or through the router and workers (stopped in a finally)."""
+         dispatch_settings: DispatchSettings, on_send: Callable[[str, int], None] | None,
+         log: RunLogWriter | None, resumed: ResumeState | None,
+         finish: Callable[[Evolution, Sequence[GenerationRecord], Bus | None], None]
+         ) -> tuple[Evolution, list[GenerationRecord]]:
+    """The search with its evaluator: in process, or through the router and workers (stopped in a finally).
+
+    ``finish(evolution, records, bus)`` runs once the search is done, while the bus (None
+    in process) is still open.
+    """
     logger.info("run of %s: seed %d, population %d, %d generations, %s", problem.name, config.gp.seed,
                 config.gp.population, config.gp.generations,
                 "in process" if in_process else "remote workers" if no_workers else f"{count} local workers")
@@ -241,12 +350,15 @@ def _run(config: ProblemConfig, problem: Problem, out: Path, workers: int | None
             report(len(results))
             return results
 
-        return _search(problem, config, local, lambda: 0, progress, log, resumed)
+        evolution, records = _search(problem, config, local, lambda: 0, progress, log, resumed)
+        finish(evolution, records, None)
+        return evolution, records
     else:
         endpoint = listen or DEFAULT_ROUTER_ENDPOINT
         processes: list = []
+        worker_log = _WorkerLog(log)
         with Bus.router(endpoint) as bus, Dispatcher(bus, problem, settings=dispatch_settings,
-                                                     on_send=on_send) as dispatcher:
+                                                     on_send=on_send, on_event=worker_log) as dispatcher:
             try:
                 if not no_workers:
                     processes = _spawn_workers(count, endpoint, out / "logs")
@@ -277,8 +389,10 @@ def _run(config: ProblemConfig, problem: Problem, out: Path, workers: int | None
                         report(len(results))
                     return results
 
-                return _search(problem, config, dispatched, lambda: len(dispatcher.workers()), progress, log,
-                               resumed)
+                evolution, records = _search(problem, config, dispatched, lambda: len(dispatcher.workers()),
+                                             progress, log, resumed, worker_log)
+                finish(evolution, records, bus)
+                return evolution, records
             finally:
                 _stop_workers(processes)
 
@@ -290,8 +404,8 @@ def _all_dead(processes: Sequence[tuple[subprocess.Popen, object]]) -> bool:
 def _search(problem: Problem, config: ProblemConfig,
             evaluate: Callable[[Sequence[ControlLaw], Callable[[int], None]], list[Evaluation]],
             alive: Callable[[], int], progress: Callable[[Progress], None] | None,
-            log: RunLogWriter | None = None, resumed: ResumeState | None = None
-            ) -> tuple[Evolution, list[GenerationRecord]]:
+            log: RunLogWriter | None = None, resumed: ResumeState | None = None,
+            worker_log: _WorkerLog | None = None) -> tuple[Evolution, list[GenerationRecord]]:
     """The ask/tell loop with the cache; ``evaluate(laws, report)`` calls ``report(done)`` as it goes.
 
     Each generation's evaluations and state go to ``log``, flushed once the generation is
@@ -324,6 +438,8 @@ def _search(problem: Problem, config: ProblemConfig,
     while not evolution.done:
         generation_started = time.perf_counter()
         generation = evolution.generation
+        if worker_log is not None:
+            worker_log.generation = generation
         laws = evolution.ask()
         seen = cache.seen(laws)
         misses = len({(law.tokens, law.constants) for law in laws} - seen)
@@ -345,7 +461,9 @@ def _search(problem: Problem, config: ProblemConfig,
                          time.perf_counter() - generation_started)
         records.append(record)
         if log is not None:
-            _log_generation(log, generation, laws, evaluations, seen, evolution, record, summary.penalised_unsent)
+            with log.timed():
+                _log_generation(log, generation, laws, evaluations, seen, evolution, record,
+                                summary.penalised_unsent, None if worker_log is None else alive())
         logger.info("generation %d: %d laws, %d evaluated, cache hit rate %.0f %%, best Γ1 %.6g, front %d, %.1f s",
                     record.generation, record.asked, record.evaluated, 100 * record.hit_rate,
                     record.best_first_cost, record.front_size, record.seconds)
@@ -354,7 +472,7 @@ def _search(problem: Problem, config: ProblemConfig,
 
 def _log_generation(log: RunLogWriter, generation: int, laws: Sequence[ControlLaw],
                     evaluations: Sequence[Evaluation], seen: set[tuple], evolution: Evolution,
-                    record: GenerationRecord, penalised_unsent: int) -> None:
+                    record: GenerationRecord, penalised_unsent: int, workers: int | None) -> None:
     """One generation's /evaluation messages and its /generation message, then a flush."""
     first: set[tuple] = set()
     for candidate, (law, evaluation) in enumerate(zip(laws, evaluations, strict=True)):
@@ -366,7 +484,7 @@ def _log_generation(log: RunLogWriter, generation: int, laws: Sequence[ControlLa
     log.write("/generation", generation_record(
         generation=generation, asked=record.asked, cache_hits=record.cache_hits, evaluated=record.evaluated,
         penalised_unsent=penalised_unsent, seconds=record.seconds, snapshot=evolution.snapshot(),
-        front=evolution.front()))
+        front=evolution.front(), workers=workers))
     log.end_generation()
 
 

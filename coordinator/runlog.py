@@ -1,138 +1,61 @@
-"""The run log ``run.mcap``: channels, their JSON schemas, the record codecs and the writer.
+"""The run log ``run.mcap``: the coordinator's records and its writer.
 
-Four channels, JSON-encoded with a ``jsonschema`` schema each (Foxglove reads them);
-``docs/log-format.md`` describes every field::
+The channels, their JSON Schemas and the generic MCAP writer and reader are shared with
+the analysis service and live in :mod:`crystalbox.runlog`; this module builds the
+coordinator's records (pure functions, shared with :mod:`coordinator.replay`) and
+:class:`RunLogWriter`. ``docs/log-format.md`` describes every field::
 
-    /run         once, first: the configuration, resolved settings, versions, seed, host
-    /evaluation  per candidate asked for: the law as sent, the evaluation, cache hit
-    /generation  per generation: statistics, population, front, the evolution's state
-    /front       once, last: the final front, the same records as front.json
+    /run                 once, first: the configuration, resolved settings, versions, seed, host
+    /worker              worker joined, left, lost (tasks re-dispatched), request re-dispatched
+    /evaluation          per candidate asked for: the law as sent, the evaluation, cache hit
+    /generation          per generation: statistics, population, front, the evolution's state
+    /trajectory          per final-front law: x(t), ẋ(t), r(t), subsampled (msgpack)
+    /trajectory/preview  the same, downsampled further (JSON, for viewers)
+    /front               once, last: the final front, the same records as front.json
 
 The file is chunked (zstd, ~512 KiB) and indexed, and :meth:`RunLogWriter.end_generation`
 ends the chunk and flushes the file after each generation, so a killed run loses at most
-the generation in progress. The writer is the I/O edge; the record functions here are
-pure and shared with :mod:`coordinator.replay`.
+the generation in progress.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import json
 import logging
-import math
 import platform
 import socket
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from importlib import metadata
 from pathlib import Path
-from types import TracebackType
-from typing import IO, Any
+from typing import Any, Protocol
 
-from mcap.writer import CompressionType, IndexType, Writer
+import numpy as np
 
 from crystalbox import ControlLaw, Evaluation, Problem, ProblemConfig, law_from_wire, law_to_wire, to_infix
+from crystalbox.dispatch import WorkerEvent
 from crystalbox.expression import TreeLimits
+from crystalbox.frequency import kuramoto_order_parameter
+from crystalbox.simulation import IntegrationStatus
 from crystalbox.protocol import problem_hash, problem_to_wire
+from crystalbox.runlog import CHUNK_SIZE, LOG_FORMAT_VERSION, LogKind, LogWriter, from_number, number, schemas
 
 from .evolution import EvolutionSnapshot, Scored
 from .front import front_records
 
 logger = logging.getLogger(__name__)
 
-LOG_FORMAT_VERSION = 1
-CHUNK_SIZE = 512 * 1024
-PROFILE = "crystalbox"
 PACKAGES = ("crystalbox", "deap", "numpy", "scipy", "numba", "sympy", "eclipse-zenoh", "msgpack", "mcap")
 # Logged laws are re-read with the limits the search itself used for unsent laws: the log
 # holds laws beyond the problem's tree limits too (penalised, never sent).
 LOG_LIMITS = TreeLimits(max_nodes=10**9, max_height=10**6, max_bytes=10**12)
 
-# ----------------------------------------------------------------------------- schemas
-
-_NUMBER = {"type": ["number", "string"], "description": "a float; non-finite as \"nan\", \"inf\", \"-inf\""}
-_NUMBERS = {"type": "array", "items": _NUMBER}
-_TREE = {"type": "object", "required": ["tokens", "constants"],
-         "properties": {"tokens": {"type": "array", "items": {"type": ["string", "number"]}},
-                        "constants": {"type": "object", "additionalProperties": {"type": "number"}}}}
-_EVALUATION_FIELDS = {
-    "constants": {"type": "object", "additionalProperties": {"type": "number"}},
-    "costs": _NUMBERS, "omega": _NUMBERS, "amplitude": _NUMBERS,
-    "flags": {"type": "array", "items": {"type": "string"}},
-    "penalty": {"type": ["string", "null"]}, "penalty_message": {"type": ["string", "null"]},
-    "steps": {"type": "integer"}, "rhs_calls": {"type": "integer"},
-}
-_MEMBER = {"type": "object", "required": ["infix", "tree", "costs", "evaluation"],
-           "properties": {"infix": {"type": "string"}, "tree": _TREE, "costs": _NUMBERS,
-                          "evaluation": {"type": ["object", "null"], "properties": _EVALUATION_FIELDS}}}
-
-SCHEMAS: dict[str, dict] = {
-    "/run": {
-        "title": "crystalbox.Run", "type": "object",
-        "required": ["format_version", "run_id", "problem_name", "problem_hash", "config_toml", "settings",
-                     "versions", "seed", "host", "resumed_from"],
-        "properties": {
-            "format_version": {"type": "integer"}, "run_id": {"type": "string"},
-            "problem_name": {"type": "string"}, "problem_hash": {"type": "string"},
-            "config_toml": {"type": ["string", "null"], "description": "the TOML text as given, if known"},
-            "settings": {"type": "object", "required": ["problem", "gp", "description"]},
-            "versions": {"type": "object", "additionalProperties": {"type": ["string", "null"]}},
-            "seed": {"type": "integer"},
-            "host": {"type": "object", "required": ["hostname", "platform", "python"]},
-            "resumed_from": {"type": ["object", "null"], "required": ["path", "run_id", "generation"]},
-        },
-    },
-    "/evaluation": {
-        "title": "crystalbox.Evaluation", "type": "object",
-        "required": ["generation", "candidate", "tree", "infix", "cache_hit", *_EVALUATION_FIELDS],
-        "properties": {"generation": {"type": "integer"}, "candidate": {"type": "integer"},
-                       "tree": _TREE, "infix": {"type": "string"}, "cache_hit": {"type": "boolean"},
-                       **_EVALUATION_FIELDS},
-    },
-    "/generation": {
-        "title": "crystalbox.Generation", "type": "object",
-        "required": ["generation", "asked", "cache_hits", "evaluated", "penalised_unsent", "best_first_cost",
-                     "best_costs", "front_size", "seconds", "population", "front", "evolution"],
-        "properties": {
-            "generation": {"type": "integer"}, "asked": {"type": "integer"}, "cache_hits": {"type": "integer"},
-            "evaluated": {"type": "integer"}, "penalised_unsent": {"type": "integer"},
-            "best_first_cost": _NUMBER, "best_costs": _NUMBERS, "front_size": {"type": "integer"},
-            "seconds": {"type": "number"},
-            "population": {"type": "array", "items": _MEMBER},
-            "front": {"type": "array", "items": {"type": "integer"},
-                      "description": "indices into population"},
-            "evolution": {"type": "object", "required": ["next_generation", "done", "stopped_early", "random_state"],
-                          "properties": {"next_generation": {"type": "integer"}, "done": {"type": "boolean"},
-                                         "stopped_early": {"type": "boolean"},
-                                         "random_state": {"type": "array", "minItems": 3, "maxItems": 3}}},
-        },
-    },
-    "/front": {
-        "title": "crystalbox.Front", "type": "object", "required": ["front"],
-        "properties": {"front": {"type": "array", "items": {
-            "type": "object", "required": ["law", "tree", "length", "constants", "costs", "flags"]}}},
-    },
-}
+SCHEMAS = schemas(LogKind.RUN)  # by topic, as stored in run.mcap (crystalbox.runlog.CHANNELS)
 
 # ------------------------------------------------------------------------------ codecs
-
-
-def number(value: float) -> float | str:
-    """A float for JSON: finite as is (exact through repr), else ``"nan"``, ``"inf"``, ``"-inf"``."""
-    value = float(value)
-    return value if math.isfinite(value) else str(value)
-
-
-def from_number(value: object, where: str) -> float:
-    """The inverse of :func:`number`; raises ValueError on anything else."""
-    if isinstance(value, bool):
-        raise ValueError(f"{where}: expected a number, got a boolean")
-    if isinstance(value, (int, float)):
-        return float(value)
-    if value in ("nan", "inf", "-inf"):
-        return float(value)
-    raise ValueError(f"{where}: expected a number, got {value!r}")
 
 
 def plain(value: object) -> object:
@@ -244,8 +167,12 @@ def run_record(config: ProblemConfig, problem: Problem, *, run_id: str, config_t
 
 
 def generation_record(*, generation: int, asked: int, cache_hits: int, evaluated: int, penalised_unsent: int,
-                      seconds: float, snapshot: EvolutionSnapshot, front: Sequence[Scored]) -> dict:
-    """The /generation message; ``front`` members are referred to by index into the population."""
+                      seconds: float, snapshot: EvolutionSnapshot, front: Sequence[Scored],
+                      workers: int | None = None) -> dict:
+    """The /generation message; ``front`` members are referred to by index into the population.
+
+    ``workers``: the workers live when the generation was told (None in process).
+    """
     population = snapshot.population
     index = {id(member): i for i, member in enumerate(population)}
     n_costs = len(population[0].costs) if population else 0
@@ -254,7 +181,7 @@ def generation_record(*, generation: int, asked: int, cache_hits: int, evaluated
         "generation": generation, "asked": asked, "cache_hits": cache_hits, "evaluated": evaluated,
         "penalised_unsent": penalised_unsent, "best_first_cost": number(best[0]) if best else "nan",
         "best_costs": [number(b) for b in best], "front_size": len(front), "seconds": seconds,
-        "population": [member_record(member) for member in population],
+        "workers": workers, "population": [member_record(member) for member in population],
         "front": [index[id(member)] for member in front],
         "evolution": snapshot_record(snapshot),
     }
@@ -267,15 +194,67 @@ def evaluation_record(*, generation: int, candidate: int, sent: ControlLaw, eval
             "cache_hit": cache_hit, **evaluation_fields(evaluation)}
 
 
-def encode(record: Mapping[str, Any]) -> bytes:
-    """JSON bytes of a record (no NaN: non-finite floats are strings already)."""
-    return json.dumps(record, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode("utf-8")
+def worker_record(event: WorkerEvent, generation: int | None) -> dict:
+    """The /worker message of a dispatcher event, with the generation it happened in."""
+    return {"generation": generation, "kind": event.kind.value, "worker": event.worker, "time": event.time,
+            "task_ids": list(event.task_ids), "request_ids": list(event.request_ids), "live": event.live,
+            "reason": event.reason}
+
+
+class TrajectoryLike(Protocol):
+    """What a trajectory function returns (:class:`crystalbox.simulation.Trajectory` is one)."""
+
+    @property
+    def t(self) -> np.ndarray: ...  # (n,)
+    @property
+    def x(self) -> np.ndarray: ...  # (n, N)
+    @property
+    def xdot(self) -> np.ndarray: ...  # (n, N)
+    @property
+    def status(self) -> IntegrationStatus: ...
+
+
+def subsample_indices(samples: int, points: int) -> np.ndarray:
+    """``points`` sample indices spread evenly over ``samples`` (first and last included), or all of them."""
+    if points < 2:
+        raise ValueError(f"need at least 2 points, got {points}")
+    if samples <= points:
+        return np.arange(samples)
+    return np.unique(np.round(np.linspace(0, samples - 1, points)).astype(np.int64))
+
+
+def trajectory_records(*, run_id: str, index: int, law: ControlLaw, trajectory: TrajectoryLike, points: int,
+                       preview_points: int) -> tuple[dict, dict]:
+    """The /trajectory record (msgpack: plain floats, NaN as is) and its /trajectory/preview (JSON).
+
+    r(t) is the Kuramoto order parameter of all samples (Hilbert phases need the full
+    resolution), subsampled afterwards like x and ẋ. A trajectory that failed has NaN
+    samples after the failure; its r is NaN throughout (no phase is defined).
+    """
+    t = np.asarray(trajectory.t, dtype=np.float64)
+    x = np.asarray(trajectory.x, dtype=np.float64)
+    xdot = np.asarray(trajectory.xdot, dtype=np.float64)
+    if trajectory.status.ok and np.all(np.isfinite(x)):
+        r = kuramoto_order_parameter(x)
+    else:
+        r = np.full(len(t), np.nan)
+
+    def record(keep: np.ndarray, as_json: bool) -> dict:
+        convert = number if as_json else float
+        def column(values: np.ndarray) -> list:
+            return [convert(v) for v in values[keep].tolist()]
+        return {"run_id": run_id, "index": index, "law": to_infix(law), "tree": law_to_wire(law),
+                "status": trajectory.status.code, "message": trajectory.status.message, "samples": len(t),
+                "points": len(keep), "t": column(t), "x": [column(x[:, j]) for j in range(x.shape[1])],
+                "xdot": [column(xdot[:, j]) for j in range(xdot.shape[1])], "r": column(r)}
+
+    return record(subsample_indices(len(t), points), False), record(subsample_indices(len(t), preview_points), True)
 
 
 # ------------------------------------------------------------------------------ writer
 
 
-class RunLogWriter:
+class RunLogWriter(LogWriter):
     """Writes ``run.mcap``; use as a context manager so the file is finished on every exit.
 
     Parameters
@@ -287,62 +266,40 @@ class RunLogWriter:
     """
 
     def __init__(self, path: str | Path, run: Mapping[str, Any]) -> None:
-        self.path = Path(path)
-        self._stream: IO[bytes] = open(self.path, "wb")
+        started = time.perf_counter()
+        self.seconds = 0.0  # spent logging: in this writer and in the blocks timed with timed()
+        super().__init__(path, LogKind.RUN, metadata={"crystalbox.run": {
+            "run_id": str(run["run_id"]), "seed": str(run["seed"]), "problem_hash": str(run["problem_hash"]),
+            "config_toml": run["config_toml"] or "", "settings": json.dumps(run["settings"])}})
         try:
-            self._writer = Writer(self._stream, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD,
-                                  index_types=IndexType.ALL)
-            self._writer.start(profile=PROFILE, library=f"crystalbox run log {LOG_FORMAT_VERSION}")
-            self._channels = {}
-            for topic, schema in SCHEMAS.items():
-                schema_id = self._writer.register_schema(name=schema["title"], encoding="jsonschema",
-                                                         data=json.dumps(schema).encode("utf-8"))
-                self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
-                                                                      schema_id=schema_id)
-            self._writer.add_metadata("crystalbox.run", {
-                "run_id": str(run["run_id"]), "seed": str(run["seed"]), "problem_hash": str(run["problem_hash"]),
-                "config_toml": run["config_toml"] or "", "settings": json.dumps(run["settings"])})
             self.write("/run", run)
-            self._writer.flush()
+            self.flush()
         except BaseException:
-            self._stream.close()
+            self.close()
             raise
-        self._closed = False
+        self.seconds += time.perf_counter() - started
 
-    def write(self, topic: str, record: Mapping[str, Any], *, log_time: int | None = None,
-              publish_time: int | None = None) -> None:
-        """One message; ``log_time`` / ``publish_time`` in ns since the epoch (now by default)."""
-        self.write_bytes(topic, encode(record), log_time=log_time, publish_time=publish_time)
+    @contextlib.contextmanager
+    def timed(self) -> Iterator[None]:
+        """Count the time spent in the block (building and writing records) in :attr:`seconds`."""
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds += time.perf_counter() - started
 
-    def write_bytes(self, topic: str, data: bytes, *, log_time: int | None = None,
-                    publish_time: int | None = None) -> None:
-        """One message already encoded (used to carry a resumed run's history over unchanged)."""
-        now = time.time_ns()
-        log_time = now if log_time is None else log_time
-        self._writer.add_message(channel_id=self._channels[topic], log_time=log_time, data=data,
-                                 publish_time=log_time if publish_time is None else publish_time)
+    def close(self) -> None:
+        started = time.perf_counter()
+        try:
+            super().close()
+        finally:
+            self.seconds += time.perf_counter() - started
 
     def end_generation(self) -> None:
         """End the chunk and flush the file: everything written so far survives a kill."""
-        self._writer.flush()
-
-    def close(self) -> None:
-        """Write the summary (index, statistics) and close the file; idempotent."""
-        if self._closed:
-            return
-        self._closed = True
-        try:
-            self._writer.finish()
-        finally:
-            self._stream.close()
-
-    def __enter__(self) -> RunLogWriter:
-        return self
-
-    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
-                 traceback: TracebackType | None) -> None:
-        self.close()
+        self.flush()
 
 
-__all__ = ["CHUNK_SIZE", "LOG_FORMAT_VERSION", "RunLogWriter", "SCHEMAS", "evaluation_record", "front_records",
-           "generation_record", "run_record"]
+__all__ = ["CHUNK_SIZE", "LOG_FORMAT_VERSION", "RunLogWriter", "SCHEMAS", "TrajectoryLike", "evaluation_record",
+           "front_records", "generation_record", "run_record", "subsample_indices", "trajectory_records",
+           "worker_record"]

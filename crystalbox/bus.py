@@ -9,31 +9,61 @@ Configuration (measured on Zenoh 1.10; see ``docs/protocol.md``):
 
 - multicast scouting is off and ``scouting/delay`` is 0 in every session;
 - clients use ``connect/timeout_ms = -1`` so a client opened before its router waits
-  for it instead of failing at once;
+  for it instead of failing at once (and logs every :data:`CONNECT_WARNING_PERIOD` s
+  while it waits: a router that refuses its credentials looks the same from here);
 - ``transport/link/rx/max_message_size`` is set explicitly: Zenoh drops a larger
   message *silently*, so callers treat a missing reply as a possible oversize drop;
 - workers set ``transport/link/tx/lease`` to a few seconds, so a frozen worker's
   liveliness token is withdrawn after that long (a killed one's within milliseconds).
+
+Security (``deploy/README.md``) is one switch: a :class:`BusSettings` loaded from a
+small TOML file (:func:`load_bus_settings`), named by the environment variable
+:data:`BUS_CONFIG_ENV` or passed explicitly. It turns on any of mutual TLS
+(``transport/link/tls/*``, ``tls/HOST:PORT`` endpoints), user/password authentication
+(``transport/auth/usrpwd/*``) and, on the router, Zenoh access control
+(``access_control``: deny by default; workers may serve the evaluation keys, only
+coordinators may query them). Every key was checked against the installed Zenoh
+1.10's configuration schema (``zenoh.Config().get_json(key)``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import ipaddress
 import json
 import logging
+import os
 import queue
 import signal
 import socket
 import threading
-from collections.abc import Callable
+import time
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import zenoh
+
+from .errors import ConfigError, CrystalboxError
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_MESSAGE_SIZE = 16 * 1024 * 1024
 WORKER_LEASE_MS = 2500
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+BUS_CONFIG_ENV = "CRYSTALBOX_BUS_CONFIG"
+CONNECT_WARNING_PERIOD = 10.0
+
+
+class BusConfigError(ConfigError):
+    """A bus settings file or an endpoint is malformed; the message names the key and says what to change."""
+
+
+class BusConnectError(CrystalboxError):
+    """A session could not be opened (or the caller gave up waiting for its router)."""
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -44,37 +74,434 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     return f"tcp/{host}:{port}"
 
 
-def _base_config(mode: str, max_message_size: int) -> zenoh.Config:
+# ------------------------------------------------------------------------------ endpoints
+
+
+@dataclass(frozen=True, slots=True)
+class Endpoint:
+    """A Zenoh locator ``<protocol>/<host>:<port>`` (metadata after ``?`` / ``#`` is kept as given)."""
+
+    protocol: str
+    host: str
+    port: int
+    text: str
+
+    @property
+    def loopback(self) -> bool:
+        """True for ``localhost`` and loopback addresses (127.0.0.0/8, ::1); 0.0.0.0 and :: are not."""
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+
+def parse_endpoint(text: str) -> Endpoint:
+    """Split ``tcp/127.0.0.1:7447``, ``tls/[::1]:7447`` or ``tls/head.example:7447``.
+
+    Raises
+    ------
+    BusConfigError
+        If it is not ``<tcp|tls>/<host>:<port>`` with a port in 1-65535 (0: Zenoh 1.10's
+        Python API does not read the bound port back; use :func:`free_tcp_endpoint`).
+    """
+    body = text.split("?", 1)[0].split("#", 1)[0]
+    protocol, slash, address = body.partition("/")
+    host, colon, port_text = address.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not slash or not colon or not host or protocol not in ("tcp", "tls"):
+        raise BusConfigError(f"endpoint {text!r}: expected tcp/HOST:PORT or tls/HOST:PORT, "
+                             f"e.g. {DEFAULT_ROUTER_ENDPOINT}")
+    if not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise BusConfigError(f"endpoint {text!r}: the port must be 1-65535, got {port_text!r}")
+    return Endpoint(protocol=protocol, host=host, port=int(port_text), text=text)
+
+
+# ------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class TlsSettings:
+    """Mutual TLS: the CA that signs every bus certificate, and this host's certificate and key.
+
+    One certificate serves both roles (listening and connecting): ``deploy/make-certs.sh``
+    makes certificates valid for TLS server and client use, with the host's addresses as
+    subject alternative names (clients check the router's; ``verify_name_on_connect``).
+    """
+
+    ca: Path
+    certificate: Path
+    private_key: Path
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Credentials:
+    """User/password authentication of this session (``transport/auth/usrpwd``)."""
+
+    user: str
+    password: str = dataclasses.field(repr=False)
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Subject:
+    """Who a role is: certificate common names and/or user names.
+
+    Zenoh matches a session against the lists' product: any name of a list, and every
+    list given (names *and* users when both are set).
+    """
+
+    cert_common_names: tuple[str, ...] = ()
+    usernames: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.cert_common_names and not self.usernames:
+            raise BusConfigError("an access-control subject needs cert_common_names or usernames "
+                                 "(an empty subject would match every session)")
+
+    def to_zenoh(self, subject_id: str) -> dict[str, Any]:
+        subject: dict[str, Any] = {"id": subject_id}
+        if self.cert_common_names:
+            subject["cert_common_names"] = list(self.cert_common_names)
+        if self.usernames:
+            subject["usernames"] = list(self.usernames)
+        return subject
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class AccessControl:
+    """The router's access-control roles (deny by default).
+
+    *Workers* may declare queryables and liveliness tokens on ``crystalbox/eval/*`` and
+    ``crystalbox/workers/*``, answer evaluation queries, and fetch problems. *Coordinators*
+    (and analysis services) may do what workers may, and also query evaluation keys,
+    watch worker tokens, serve problems, and publish and receive fronts. Sessions of
+    the router's own process (the embedded router of ``crystalbox run``) are not filtered.
+    """
+
+    coordinators: Subject
+    workers: Subject
+
+    def to_zenoh(self) -> dict[str, Any]:
+        """The ``access_control`` section of a Zenoh 1.10 configuration."""
+        return {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": [dict(rule, permission="allow") for rule in _ACL_RULES],
+            "subjects": [self.workers.to_zenoh("crystalbox-workers"),
+                         self.coordinators.to_zenoh("crystalbox-coordinators")],
+            "policies": [
+                {"id": "workers", "subjects": ["crystalbox-workers"], "rules": list(_WORKER_RULES)},
+                {"id": "coordinators", "subjects": ["crystalbox-coordinators"],
+                 "rules": list(_WORKER_RULES + _COORDINATOR_RULES)},
+            ],
+        }
+
+
+def _keys(*suffixes: str) -> list[str]:
+    # ``**/`` so the rules hold in every namespace (``**`` also matches no chunk at all).
+    return [f"**/crystalbox/{suffix}" for suffix in suffixes]
+
+
+# Flows are from the router's side: ingress is what a session sends to the router,
+# egress what the router forwards to it. A worker's evaluation queries come *in* from a
+# coordinator and go *out* to the worker; its replies come in from the worker and go out
+# to the coordinator.
+_ACL_RULES: tuple[dict[str, Any], ...] = (
+    {"id": "worker-serves", "flows": ["ingress"], "messages": ["declare_queryable", "liveliness_token", "reply"],
+     "key_exprs": _keys("eval/*", "workers/*")},
+    {"id": "worker-is-asked", "flows": ["egress"], "messages": ["query"], "key_exprs": _keys("eval/*")},
+    {"id": "worker-fetches-problems", "flows": ["ingress"], "messages": ["query"], "key_exprs": _keys("problem/*")},
+    {"id": "worker-gets-problems", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
+     "key_exprs": _keys("problem/*")},
+    {"id": "coordinator-asks", "flows": ["ingress"],
+     "messages": ["query", "declare_liveliness_subscriber", "liveliness_query"],
+     "key_exprs": _keys("eval/*", "workers/*")},
+    {"id": "coordinator-is-answered", "flows": ["egress"],
+     "messages": ["reply", "liveliness_token", "declare_queryable"], "key_exprs": _keys("eval/*", "workers/*")},
+    {"id": "coordinator-serves-problems", "flows": ["ingress"], "messages": ["declare_queryable", "reply"],
+     "key_exprs": _keys("problem/*")},
+    {"id": "coordinator-is-asked-problems", "flows": ["egress"], "messages": ["query"],
+     "key_exprs": _keys("problem/*")},
+    {"id": "fronts", "flows": ["ingress", "egress"], "messages": ["query", "reply", "declare_queryable"],
+     "key_exprs": _keys("front")},
+)
+_WORKER_RULES = ("worker-serves", "worker-is-asked", "worker-fetches-problems", "worker-gets-problems")
+_COORDINATOR_RULES = ("coordinator-asks", "coordinator-is-answered", "coordinator-serves-problems",
+                      "coordinator-is-asked-problems", "fronts")
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class BusSettings:
+    """How sessions authenticate and what the router admits; the default is an open bus.
+
+    Parameters
+    ----------
+    tls
+        Mutual TLS: endpoints must then be ``tls/HOST:PORT``.
+    credentials
+        This session's user and password.
+    users_file
+        Router only: the ``user:password`` lines it admits (``transport/auth/usrpwd/dictionary_file``).
+    access_control
+        Router only: the roles of :class:`AccessControl`; needs ``tls`` or ``users_file``
+        (subjects are matched by certificate name or user name).
+    source
+        Where the settings were read from (for log lines).
+    """
+
+    tls: TlsSettings | None = None
+    credentials: Credentials | None = None
+    users_file: Path | None = None
+    access_control: AccessControl | None = None
+    source: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.access_control is not None and self.tls is None and self.users_file is None:
+            raise BusConfigError("[access_control] needs [tls] or [auth] users_file: without authentication no "
+                                 "session can be told apart")
+
+    def describe(self) -> str:
+        """``mutual TLS, user/password, access control`` (what is on), or ``no TLS, no authentication``."""
+        parts = []
+        if self.tls is not None:
+            parts.append("mutual TLS")
+        if self.credentials is not None or self.users_file is not None:
+            parts.append("user/password")
+        if self.access_control is not None:
+            parts.append("access control")
+        return ", ".join(parts) if parts else "no TLS, no authentication"
+
+    def check_endpoint(self, endpoint: str) -> Endpoint:
+        """Parse ``endpoint`` and check that its protocol agrees with :attr:`tls`.
+
+        Raises
+        ------
+        BusConfigError
+            For a ``tcp/`` endpoint with TLS on (it would be unencrypted) or a ``tls/`` one without.
+        """
+        parsed = parse_endpoint(endpoint)
+        if self.tls is not None and parsed.protocol != "tls":
+            raise BusConfigError(f"endpoint {endpoint!r}: with [tls] in {self.source or 'the bus settings'}, "
+                                 f"use tls/{parsed.host}:{parsed.port}")
+        if self.tls is None and parsed.protocol == "tls":
+            raise BusConfigError(f"endpoint {endpoint!r} needs a [tls] section in the bus settings "
+                                 f"(set {BUS_CONFIG_ENV}), or use tcp/{parsed.host}:{parsed.port}")
+        return parsed
+
+
+OPEN_BUS = BusSettings()
+
+_SECTIONS: dict[str, tuple[str, ...]] = {
+    "tls": ("ca", "certificate", "private_key"),
+    "auth": ("user", "password", "users_file"),
+    "access_control": ("coordinator_cert_common_names", "coordinator_usernames", "worker_cert_common_names",
+                       "worker_usernames"),
+}
+
+
+def _unknown(what: str, name: str, known: Sequence[str]) -> BusConfigError:
+    close = difflib.get_close_matches(name, list(known), n=1)
+    hint = f"; did you mean {close[0]!r}?" if close else f"; known: {', '.join(known)}"
+    return BusConfigError(f"unknown {what} {name!r}{hint}")
+
+
+def parse_bus_settings(data: Mapping[str, Any], *, base: Path = Path("."), source: str | None = None) -> BusSettings:
+    """Bus settings from a parsed TOML mapping; relative paths are taken from ``base``.
+
+    Raises
+    ------
+    BusConfigError
+        On unknown sections or keys, wrong types, missing files, or an incomplete section.
+    """
+    where = source or "bus settings"
+    for section, table in data.items():
+        if section not in _SECTIONS:
+            raise _unknown(f"section in {where}:", section, list(_SECTIONS))
+        if not isinstance(table, Mapping):
+            raise BusConfigError(f"{where}: [{section}] must be a table")
+        for key in table:
+            if key not in _SECTIONS[section]:
+                raise _unknown(f"key in [{section}] of {where}:", key, _SECTIONS[section])
+
+    def text(section: str, key: str) -> str | None:
+        value = data.get(section, {}).get(key)
+        if value is not None and (not isinstance(value, str) or not value):
+            raise BusConfigError(f"{where}: {section}.{key} must be a non-empty string, got {value!r}")
+        return value
+
+    def path(section: str, key: str) -> Path | None:
+        value = text(section, key)
+        if value is None:
+            return None
+        resolved = (base / Path(value).expanduser()).resolve()
+        if not resolved.is_file():
+            raise BusConfigError(f"{where}: {section}.{key} = {value!r}: no such file ({resolved})")
+        return resolved
+
+    def names(key: str) -> tuple[str, ...]:
+        value = data.get("access_control", {}).get(key, [])
+        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+            raise BusConfigError(f"{where}: access_control.{key} must be a list of non-empty strings, got {value!r}")
+        return tuple(value)
+
+    tls = None
+    if "tls" in data:
+        missing = [k for k in _SECTIONS["tls"] if data["tls"].get(k) is None]
+        if missing:
+            raise BusConfigError(f"{where}: [tls] needs {', '.join('tls.' + k for k in missing)} "
+                                 "(paths to the CA certificate, this host's certificate and its key)")
+        tls = TlsSettings(ca=path("tls", "ca"), certificate=path("tls", "certificate"),
+                          private_key=path("tls", "private_key"))
+    user, password = text("auth", "user"), text("auth", "password")
+    if (user is None) != (password is None):
+        raise BusConfigError(f"{where}: auth.user and auth.password go together (set both or neither)")
+    credentials = None if user is None else Credentials(user=user, password=password)
+    users_file = path("auth", "users_file")
+    access = None
+    if "access_control" in data:
+        try:
+            access = AccessControl(
+                coordinators=Subject(cert_common_names=names("coordinator_cert_common_names"),
+                                     usernames=names("coordinator_usernames")),
+                workers=Subject(cert_common_names=names("worker_cert_common_names"),
+                                usernames=names("worker_usernames")),
+            )
+        except BusConfigError as error:
+            raise BusConfigError(f"{where}: [access_control]: {error} (set coordinator_* and worker_* names)") from None
+    return BusSettings(tls=tls, credentials=credentials, users_file=users_file, access_control=access,
+                       source=source)
+
+
+def load_bus_settings(path: str | Path) -> BusSettings:
+    """Read a bus settings file (TOML: ``[tls]``, ``[auth]``, ``[access_control]``; ``deploy/README.md``).
+
+    Raises
+    ------
+    BusConfigError
+        If the file cannot be read or parsed, or a key is unknown, mistyped or names a missing file.
+    """
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as error:
+        raise BusConfigError(f"bus settings {path}: {error.strerror or error}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise BusConfigError(f"bus settings {path}: {error}") from None
+    return parse_bus_settings(data, base=path.resolve().parent, source=str(path))
+
+
+def bus_settings_from_env(environ: Mapping[str, str] = os.environ) -> BusSettings:
+    """The settings named by ``$CRYSTALBOX_BUS_CONFIG``, or :data:`OPEN_BUS` when it is unset or empty."""
+    path = environ.get(BUS_CONFIG_ENV, "")
+    return load_bus_settings(path) if path else OPEN_BUS
+
+
+def _base_config(mode: str, max_message_size: int, settings: BusSettings) -> zenoh.Config:
     config = zenoh.Config()
     config.insert_json5("mode", json.dumps(mode))
     config.insert_json5("scouting/multicast/enabled", "false")
     config.insert_json5("scouting/delay", "0")
     config.insert_json5("transport/link/rx/max_message_size", str(int(max_message_size)))
+    if settings.tls is not None:
+        tls = settings.tls
+        config.insert_json5("transport/link/tls", json.dumps({
+            "root_ca_certificate": str(tls.ca),
+            "listen_certificate": str(tls.certificate),
+            "listen_private_key": str(tls.private_key),
+            "connect_certificate": str(tls.certificate),
+            "connect_private_key": str(tls.private_key),
+            "enable_mtls": True,
+            "verify_name_on_connect": True,
+        }))
+    if settings.credentials is not None:
+        config.insert_json5("transport/auth/usrpwd/user", json.dumps(settings.credentials.user))
+        config.insert_json5("transport/auth/usrpwd/password", json.dumps(settings.credentials.password))
     return config
 
 
-def router_config(listen: str, *, max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE) -> zenoh.Config:
-    """A router session listening on ``listen`` only (e.g. ``tcp/127.0.0.1:7447``)."""
-    config = _base_config("router", max_message_size)
-    config.insert_json5("listen/endpoints", json.dumps([listen]))
+def _endpoints(endpoints: str | Sequence[str]) -> list[str]:
+    listed = [endpoints] if isinstance(endpoints, str) else list(endpoints)
+    if not listed:
+        raise BusConfigError("a router needs at least one endpoint to listen on")
+    return listed
+
+
+def router_config(listen: str | Sequence[str], *, max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE,
+                  settings: BusSettings = OPEN_BUS) -> zenoh.Config:
+    """A router session listening on ``listen`` only (one endpoint or several, e.g. one per interface).
+
+    Raises
+    ------
+    BusConfigError
+        If an endpoint is malformed or its protocol disagrees with ``settings.tls``.
+    """
+    endpoints = _endpoints(listen)
+    for endpoint in endpoints:
+        settings.check_endpoint(endpoint)
+    config = _base_config("router", max_message_size, settings)
+    config.insert_json5("listen/endpoints", json.dumps(endpoints))
     config.insert_json5("connect/endpoints", "[]")
+    if settings.users_file is not None:
+        config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(settings.users_file)))
+    if settings.access_control is not None:
+        config.insert_json5("access_control", json.dumps(settings.access_control.to_zenoh()))
     return config
 
 
-def client_config(
-    connect: str, *, lease_ms: int | None = None, max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE
-) -> zenoh.Config:
+def client_config(connect: str, *, lease_ms: int | None = None, max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE,
+                  settings: BusSettings = OPEN_BUS) -> zenoh.Config:
     """A client session of the router at ``connect``; it listens on nothing.
 
     ``lease_ms`` sets ``transport/link/tx/lease`` (workers: :data:`WORKER_LEASE_MS`).
+
+    Raises
+    ------
+    BusConfigError
+        If ``connect`` is malformed or its protocol disagrees with ``settings.tls``.
     """
-    config = _base_config("client", max_message_size)
+    settings.check_endpoint(connect)
+    config = _base_config("client", max_message_size, settings)
     config.insert_json5("connect/endpoints", json.dumps([connect]))
     config.insert_json5("connect/timeout_ms", "-1")
     config.insert_json5("listen/endpoints", "[]")
     if lease_ms is not None:
         config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     return config
+
+
+def _open_client(config: zenoh.Config, connect: str, settings: BusSettings,
+                 give_up: threading.Event | None) -> zenoh.Session:
+    """``zenoh.open`` on a helper thread, so the caller can log while it waits and give up on a signal."""
+    opened: queue.Queue = queue.Queue(maxsize=1)
+
+    def open_session() -> None:
+        try:
+            opened.put(("ok", zenoh.open(config)))
+        except Exception as error:  # handed to the caller, who raises it
+            opened.put(("error", error))
+
+    threading.Thread(target=open_session, name=f"zenoh-open {connect}", daemon=True).start()
+    started = time.monotonic()
+    next_warning = started + CONNECT_WARNING_PERIOD
+    while True:
+        try:
+            # Short waits when the caller may give up (a signal sets ``give_up`` between them).
+            kind, value = opened.get(timeout=0.25 if give_up is not None else CONNECT_WARNING_PERIOD)
+        except queue.Empty:
+            if give_up is not None and give_up.is_set():
+                raise BusConnectError(f"gave up connecting to {connect}") from None
+            now = time.monotonic()
+            if now >= next_warning:
+                logger.warning("still connecting to %s (%s) after %.0f s: the router is not up, not reachable, "
+                               "or refuses this session's certificate or credentials", connect,
+                               settings.describe(), now - started)
+                next_warning = now + CONNECT_WARNING_PERIOD
+            continue
+        if kind == "error":
+            raise BusConnectError(f"cannot open a session of {connect}: {value}") from value
+        return value
 
 
 class Declaration:
@@ -146,15 +573,65 @@ class Bus:
 
     @classmethod
     def client(cls, connect: str, *, lease_ms: int | None = None,
-               max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE) -> Bus:
-        """A client session of the router at ``connect`` (waits for the router to appear)."""
-        return cls(zenoh.open(client_config(connect, lease_ms=lease_ms, max_message_size=max_message_size)))
+               max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE, settings: BusSettings | None = None,
+               give_up: threading.Event | None = None) -> Bus:
+        """A client session of the router at ``connect`` (waits for the router to appear).
+
+        Parameters
+        ----------
+        connect
+            The router's endpoint, ``tcp/HOST:PORT`` (``tls/HOST:PORT`` with TLS on).
+        lease_ms
+            ``transport/link/tx/lease``; workers use :data:`WORKER_LEASE_MS`.
+        max_message_size
+            ``transport/link/rx/max_message_size`` (larger messages are dropped silently).
+        settings
+            Authentication; None reads :func:`bus_settings_from_env` (``$CRYSTALBOX_BUS_CONFIG``).
+        give_up
+            When set while the router is still awaited, stop waiting.
+
+        Raises
+        ------
+        BusConfigError
+            If the settings or the endpoint are malformed.
+        BusConnectError
+            If Zenoh cannot open the session, or ``give_up`` was set first.
+        """
+        settings = bus_settings_from_env() if settings is None else settings
+        config = client_config(connect, lease_ms=lease_ms, max_message_size=max_message_size, settings=settings)
+        return cls(_open_client(config, connect, settings, give_up))
 
     @classmethod
-    def router(cls, listen: str = DEFAULT_ROUTER_ENDPOINT, *,
-               max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE) -> Bus:
-        """A router session listening on ``listen`` (no separate zenohd needed)."""
-        return cls(zenoh.open(router_config(listen, max_message_size=max_message_size)))
+    def router(cls, listen: str | Sequence[str] = DEFAULT_ROUTER_ENDPOINT, *,
+               max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE, settings: BusSettings | None = None) -> Bus:
+        """A router session listening on ``listen`` (no separate zenohd needed); the embedded router too.
+
+        Logs where it listens and with what security, and warns for every non-loopback
+        endpoint without TLS. ``settings`` None reads :func:`bus_settings_from_env`.
+
+        Raises
+        ------
+        BusConfigError
+            If the settings or an endpoint are malformed.
+        BusConnectError
+            If Zenoh cannot listen (e.g. the port is taken).
+        """
+        settings = bus_settings_from_env() if settings is None else settings
+        endpoints = _endpoints(listen)
+        config = router_config(endpoints, max_message_size=max_message_size, settings=settings)
+        for endpoint in endpoints:
+            if settings.tls is None and not parse_endpoint(endpoint).loopback:
+                logger.warning("router listens on %s without TLS: traffic is unencrypted%s; see deploy/README.md "
+                               "(set %s to a bus settings file with [tls])", endpoint,
+                               "" if settings.users_file else " and anyone who reaches it can join the bus",
+                               BUS_CONFIG_ENV)
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as error:
+            raise BusConnectError(f"cannot start a router on {', '.join(endpoints)}: {error}") from error
+        logger.info("router listening on %s (%s%s)", ", ".join(endpoints), settings.describe(),
+                    f", settings {settings.source}" if settings.source else "")
+        return cls(session)
 
     def __enter__(self) -> Bus:
         return self
@@ -247,23 +724,26 @@ class Bus:
         return answers
 
 
-def run_router(listen: str = DEFAULT_ROUTER_ENDPOINT, *, stop: threading.Event | None = None) -> None:
-    """Run a standalone router on ``listen`` until SIGTERM/SIGINT (or ``stop`` is set).
+def run_router(listen: str | Sequence[str] = DEFAULT_ROUTER_ENDPOINT, *, settings: BusSettings | None = None,
+               stop: threading.Event | None = None) -> None:
+    """Run a standalone router on ``listen`` (one or more endpoints) until SIGTERM/SIGINT or ``stop``.
 
-    ``crystalbox router --listen ENDPOINT``. Port 0 is not read back by Zenoh 1.10's
-    Python API: pick one with :func:`free_tcp_endpoint` instead.
+    ``crystalbox router --listen ENDPOINT [--listen ENDPOINT ...]``; the same
+    :meth:`Bus.router` as the embedded router of ``crystalbox run``. Port 0 is not read
+    back by Zenoh 1.10's Python API: pick one with :func:`free_tcp_endpoint` instead.
+    ``settings`` None reads :func:`bus_settings_from_env`.
     """
     stop = stop or threading.Event()
+    endpoints = _endpoints(listen)
     if threading.current_thread() is threading.main_thread():
         previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
     else:
         previous = {}
     try:
-        with Bus.router(listen):
-            logger.info("router listening on %s", listen)
+        with Bus.router(endpoints, settings=settings):
             while not stop.wait(timeout=0.5):  # wakes to let signal handlers run
                 pass
-        logger.info("router on %s stopped", listen)
+        logger.info("router on %s stopped", ", ".join(endpoints))
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

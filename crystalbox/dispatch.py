@@ -20,11 +20,23 @@ How it works (one thread sends; Zenoh callbacks only record into a queue):
   backs off briefly. Results are accepted once per task id; late and duplicate replies
   are ignored. A task that failed ``max_attempts`` times raises :class:`DispatchError`.
 - *No worker*: a warning is logged every ``idle_warning`` seconds instead of a silent hang.
+- *Events*: ``on_event`` receives a :class:`WorkerEvent` for each worker joining, leaving,
+  lost with requests in flight, and each request re-dispatched (the coordinator logs them
+  to ``/worker``). Liveliness changes are stamped when Zenoh reports them and handed over
+  on the dispatching thread, so a callback may write to a log that thread owns.
+
+Front publication (:func:`publish_front`, :func:`serve_fronts`): the coordinator (and
+``crystalbox replay --publish``) pushes a :class:`~crystalbox.protocol.FrontPublication`
+to ``crystalbox/front`` as a query payload; every service serving that key (the analysis
+service) decodes it and answers with a :class:`~crystalbox.protocol.FrontReceipt`, so the
+publisher learns who took it. A query, not a put: the bus has no publish/subscribe, and a
+receipt tells the publisher that nobody was listening instead of leaving it to guess.
 """
 
 from __future__ import annotations
 
 import collections
+import enum
 import itertools
 import logging
 import math
@@ -38,13 +50,15 @@ from .bus import Bus, Cancel, Declaration
 from .errors import CrystalboxError, ProtocolError
 from .evaluation import Evaluation
 from .expression import ControlLaw
-from .keys import eval_key, problem_key, worker_from_token_key, workers_selector
+from .keys import check_worker_id, eval_key, front_key, problem_key, worker_from_token_key, workers_selector
 from .problem import Problem
 from .protocol import (
     Candidate,
     ErrorReply,
     EvaluationRequest,
     EvaluationResult,
+    FrontPublication,
+    FrontReceipt,
     ProblemAnnouncement,
     decode_message,
     problem_hash,
@@ -79,6 +93,33 @@ class DispatchSettings:
         for name in ("request_timeout", "idle_warning"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DispatchSettings.{name} must be > 0, got {getattr(self, name)}")
+
+
+class WorkerEventKind(enum.StrEnum):
+    """What happened to a worker, as the dispatcher saw it."""
+
+    JOIN = "join"  # its liveliness token appeared
+    LEAVE = "leave"  # its token went with nothing in flight
+    LOST = "lost"  # its token went with requests in flight: their tasks were re-dispatched
+    REDISPATCH = "redispatch"  # a request ended without a valid reply: its tasks were re-dispatched
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class WorkerEvent:
+    """One worker event: kind, worker id, wall time (ns since the epoch), the tasks handed back.
+
+    ``task_ids`` are the dispatcher's task ids re-queued by this event (empty for join and
+    leave); ``request_ids`` the requests concerned; ``live`` the workers the dispatcher
+    holds after the event; ``reason`` a sentence for lost and re-dispatched work.
+    """
+
+    kind: WorkerEventKind
+    worker: str
+    time: int
+    task_ids: tuple[int, ...] = ()
+    request_ids: tuple[int, ...] = ()
+    live: int
+    reason: str | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -132,17 +173,22 @@ class Dispatcher:
     on_send
         Called as ``on_send(worker, task_count)`` right after each request is sent
         (instrumentation for tests and benchmarks), on the dispatching thread.
+    on_event
+        Called with each :class:`WorkerEvent`, on the dispatching thread (the thread in
+        :meth:`evaluate`; events that happen between batches are delivered at the next).
     """
 
     def __init__(self, bus: Bus, problem: Problem, *, namespace: str = "",
                  settings: DispatchSettings = DispatchSettings(),
-                 on_send: Callable[[str, int], None] | None = None) -> None:
+                 on_send: Callable[[str, int], None] | None = None,
+                 on_event: Callable[[WorkerEvent], None] | None = None) -> None:
         self.problem = problem
         self.problem_hash = problem_hash(problem)
         self.settings = settings
         self._bus = bus
         self._namespace = namespace
         self._on_send = on_send
+        self._on_event = on_event
         self._events: queue.Queue = queue.Queue()
         self._live: set[str] = set()
         self._live_changed = threading.Condition()
@@ -186,7 +232,7 @@ class Dispatcher:
         with self._live_changed:
             self._live.add(worker)
             self._live_changed.notify_all()
-        self._events.put(("join", worker))
+        self._events.put(("join", worker, time.time_ns()))
 
     def _left(self, key: str) -> None:
         try:
@@ -196,7 +242,7 @@ class Dispatcher:
         with self._live_changed:
             self._live.discard(worker)
             self._live_changed.notify_all()
-        self._events.put(("leave", worker))
+        self._events.put(("leave", worker, time.time_ns()))
 
     # ------------------------------------------------------------ public
 
@@ -281,36 +327,50 @@ class Dispatcher:
     def _handle(self, event: tuple) -> None:
         kind = event[0]
         if kind == "join":
-            self._on_join(event[1])
+            self._on_join(event[1], event[2])
         elif kind == "leave":
-            self._on_leave(event[1])
+            self._on_leave(event[1], event[2])
         elif kind == "reply":
             self._on_reply(event[1], event[2])
         else:
             self._on_done(event[1])
 
-    def _on_join(self, worker: str) -> None:
+    def _emit(self, kind: WorkerEventKind, worker: str, at: int | None = None, *, task_ids: Sequence[int] = (),
+              request_ids: Sequence[int] = (), reason: str | None = None) -> None:
+        if self._on_event is not None:
+            self._on_event(WorkerEvent(kind=kind, worker=worker, time=time.time_ns() if at is None else at,
+                                       task_ids=tuple(task_ids), request_ids=tuple(request_ids),
+                                       live=len(self._workers), reason=reason))
+
+    def _on_join(self, worker: str, at: int) -> None:
         if worker not in self._workers:
             self._workers[worker] = _Worker()
             logger.info("worker %s joined (%d live)", worker, len(self._workers))
+            self._emit(WorkerEventKind.JOIN, worker, at)
 
-    def _on_leave(self, worker: str) -> None:
+    def _on_leave(self, worker: str, at: int) -> None:
         state = self._workers.pop(worker, None)
         if state is None:
             return
         state.cancel.cancel()
-        handed_back = 0
+        handed_back: list[int] = []
         for request_id in sorted(state.inflight):
             request = self._requests.get(request_id)
             if request is not None and not request.released:
                 request.released = True
                 handed_back += self._release(request)
+        if not state.inflight:
+            logger.info("worker %s left (%d live)", worker, len(self._workers))
+            self._emit(WorkerEventKind.LEAVE, worker, at)
+            return
         logger.warning("worker %s lost with %d request(s) in flight; re-dispatching %d task(s) (%d live)",
-                       worker, len(state.inflight), handed_back, len(self._workers))
+                       worker, len(state.inflight), len(handed_back), len(self._workers))
+        self._emit(WorkerEventKind.LOST, worker, at, task_ids=handed_back, request_ids=sorted(state.inflight),
+                   reason=f"liveliness token withdrawn with {len(state.inflight)} request(s) in flight")
 
-    def _release(self, request: _Request) -> int:
-        """Hand a request's unfinished tasks back to the queue; how many were re-queued."""
-        requeued = 0
+    def _release(self, request: _Request) -> list[int]:
+        """Hand a request's unfinished tasks back to the queue; the task ids re-queued."""
+        requeued: list[int] = []
         for task_id in request.task_ids:
             task = self._tasks.get(task_id)
             if task is None:
@@ -323,7 +383,7 @@ class Dispatcher:
                                     f"worker {request.worker}")
             task.queued = True
             self._pending.appendleft(task_id)
-            requeued += 1
+            requeued.append(task_id)
         return requeued
 
     def _on_reply(self, request_id: int, payload: bytes) -> None:
@@ -382,7 +442,9 @@ class Dispatcher:
         if not request.answered and requeued:
             logger.warning("no valid reply from worker %s to request %d (timed out, refused, invalid, or over "
                            "max_message_size and dropped): re-dispatching %d task(s)",
-                           request.worker, request_id, requeued)
+                           request.worker, request_id, len(requeued))
+            self._emit(WorkerEventKind.REDISPATCH, request.worker, task_ids=requeued, request_ids=(request_id,),
+                       reason="no valid reply (timed out, refused, invalid, or dropped as too large)")
 
     def _expire_overdue(self) -> None:
         """A request whose completion never came (should not happen): treat it as done."""
@@ -453,3 +515,58 @@ def evaluate_over_bus(connect: str, problem: Problem, laws: Sequence[ControlLaw]
     """
     with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace, settings=settings) as dispatcher:
         return dispatcher.evaluate(laws, timeout=timeout)
+
+
+# ------------------------------------------------------------------------------ fronts
+
+
+def publish_front(bus: Bus, publication: FrontPublication, *, namespace: str = "",
+                  timeout: float = 5.0) -> tuple[FrontReceipt, ...]:
+    """Push a final front to every receiver serving ``crystalbox/front``; their receipts.
+
+    Waits until every receiver has answered or ``timeout`` seconds pass; with nobody
+    serving the key it returns at once with no receipt (logged). Invalid answers are
+    logged and dropped.
+    """
+    replies = bus.fetch(front_key(namespace), payload=publication.to_bytes(), timeout=timeout)
+    receipts = []
+    for payload in replies:
+        try:
+            receipt = FrontReceipt.from_bytes(payload)
+        except ProtocolError as error:
+            logger.warning("ignoring an invalid front receipt: %s", error)
+            continue
+        if receipt.run_id != publication.run_id:
+            logger.warning("ignoring a receipt from %s for run %s", receipt.receiver, receipt.run_id)
+            continue
+        receipts.append(receipt)
+    if receipts:
+        logger.info("front of run %s (%d laws) taken by %s", publication.run_id, len(publication.laws),
+                    ", ".join(sorted(r.receiver for r in receipts)))
+    else:
+        logger.info("front of run %s published on %s; no receiver answered", publication.run_id,
+                    front_key(namespace))
+    return tuple(receipts)
+
+
+def serve_fronts(bus: Bus, on_front: Callable[[FrontPublication], None], *, receiver: str,
+                 namespace: str = "") -> Declaration:
+    """Receive published fronts: ``on_front(publication)`` for each valid one, then a receipt.
+
+    ``on_front`` runs on Zenoh's thread: hand the publication over (a queue) and return.
+    Payloads that are not a valid :class:`FrontPublication` are logged and not answered.
+    """
+    check_worker_id(receiver)
+
+    def respond(payload: bytes | None) -> bytes | None:
+        if payload is None:
+            return None
+        try:
+            publication = FrontPublication.from_bytes(payload)
+        except ProtocolError as error:
+            logger.warning("ignoring an invalid front publication: %s", error)
+            return None
+        on_front(publication)
+        return FrontReceipt(run_id=publication.run_id, receiver=receiver, laws=len(publication.laws)).to_bytes()
+
+    return bus.serve(front_key(namespace), respond)

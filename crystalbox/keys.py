@@ -10,6 +10,9 @@ deployments share one router without seeing each other's workers.
     The liveliness token of one worker process (declared after its queryable).
 ``crystalbox/problem/<hash>``
     The queryable, declared by whoever dispatches, that serves a problem by its content hash.
+``crystalbox/front``
+    Where final fronts are pushed (a :class:`~crystalbox.protocol.FrontPublication` as a
+    query payload); each receiver (the analysis service) serves it and answers with a receipt.
 """
 
 from __future__ import annotations
@@ -92,3 +95,8 @@ def worker_from_token_key(key: str, namespace: str = "") -> str:
 def problem_key(problem_hash: str, namespace: str = "") -> str:
     """Where the problem with content hash ``problem_hash`` is served."""
     return f"{_root(namespace)}/problem/{check_problem_hash(problem_hash)}"
+
+
+def front_key(namespace: str = "") -> str:
+    """Where final fronts are published (queried with the publication as payload)."""
+    return f"{_root(namespace)}/front"

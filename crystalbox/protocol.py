@@ -21,6 +21,8 @@ Messages
 ``EvaluationRequest``     request id, problem hash, candidates (task id + wire law).
 ``EvaluationResult``      request id, problem hash, worker, duration, one ``CandidateResult`` each.
 ``ErrorReply``            request id, worker, :class:`ErrorCode`, message.
+``FrontPublication``      a run's final front: run id, problem, generation, source, laws with costs.
+``FrontReceipt``          a receiver's answer to a publication: run id, receiver, laws taken.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import hashlib
 import math
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -38,7 +41,7 @@ import msgpack
 
 from .errors import CrystalboxError, ProtocolError
 from .evaluation import Evaluation
-from .expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire
+from .expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire, to_infix
 from .frequency import MeasureSettings
 from .keys import check_problem_hash, check_worker_id
 from .model import OscillatorNetwork
@@ -509,6 +512,130 @@ class ErrorReply(Message):
                    worker=check_worker_id(body["worker"]), code=code, message=_str(body["message"], "message"))
 
 
+class FrontSource(enum.StrEnum):
+    """Who published a front: a run as it ended, or ``crystalbox replay --publish`` from a log."""
+
+    RUN = "run"
+    REPLAY = "replay"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrontLaw:
+    """One law of a published front: its wire form (fitted constants), infix, costs, flags."""
+
+    tree: dict
+    infix: str
+    costs: tuple[float, ...]
+    flags: tuple[str, ...] = ()
+
+
+MAX_FRONT = 1024
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrontPublication(Message):
+    """A run's final front, pushed to ``crystalbox/front`` when a run ends (or by a replay).
+
+    ``run_log`` is the path of the run's ``run.mcap`` on the publisher's host (or None),
+    so that a receiver on the same host can write ``analysis.mcap`` beside it.
+    """
+
+    SCHEMA: ClassVar[str] = _SCHEMA_PREFIX + "FrontPublication"
+    run_id: str
+    problem_hash: str
+    problem: Problem
+    generation: int  # the last generation told (-1 if none)
+    source: FrontSource
+    laws: tuple[FrontLaw, ...]
+    run_log: str | None = None
+
+    @classmethod
+    def of(cls, *, run_id: str, problem: Problem, generation: int, source: FrontSource,
+           laws: Sequence[tuple[ControlLaw, Sequence[float], Sequence[str]]],
+           run_log: str | None = None) -> FrontPublication:
+        """From (law, costs, flags) triples; the infix is computed here."""
+        return cls(run_id=run_id, problem_hash=problem_hash(problem), problem=problem, generation=generation,
+                   source=FrontSource(source), run_log=run_log,
+                   laws=tuple(FrontLaw(tree=law_to_wire(law), infix=to_infix(law),
+                                       costs=tuple(float(c) for c in costs), flags=tuple(flags))
+                              for law, costs, flags in laws))
+
+    def control_laws(self) -> list[ControlLaw]:
+        """The front's laws, validated against the problem's primitives and tree limits.
+
+        Raises
+        ------
+        ProtocolError
+            Naming the first invalid law.
+        """
+        laws = []
+        for i, item in enumerate(self.laws):
+            try:
+                laws.append(law_from_wire(item.tree, self.problem.primitives, self.problem.limits))
+            except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
+                raise ProtocolError(f"front law {i}: {error}"[:300]) from None
+        return laws
+
+    def _body(self) -> dict:
+        return {"run_id": self.run_id, "problem_hash": self.problem_hash, "problem": problem_to_wire(self.problem),
+                "generation": self.generation, "source": self.source.value, "run_log": self.run_log,
+                "laws": [[item.tree, item.infix, list(item.costs), list(item.flags)] for item in self.laws]}
+
+    @classmethod
+    def _from_body(cls, body: object) -> FrontPublication:
+        body = _map(body, "body", frozenset({"run_id", "problem_hash", "problem", "generation", "source", "run_log",
+                                             "laws"}))
+        announced = check_problem_hash(body["problem_hash"])
+        problem = problem_from_wire(body["problem"])
+        if problem_hash(problem) != announced:
+            raise ProtocolError(f"problem hashes to {problem_hash(problem)}, published as {announced}")
+        try:
+            source = FrontSource(body["source"])
+        except ValueError:
+            raise ProtocolError(f"unknown front source {body['source']!r:.40}") from None
+        laws = []
+        for i, item in enumerate(_list(body["laws"], "laws", max_len=MAX_FRONT)):
+            fields = _list(item, f"laws[{i}]", max_len=4)
+            if len(fields) != 4:
+                raise ProtocolError(f"laws[{i}] must be [tree, infix, costs, flags]")
+            tree, infix, costs, flags = fields
+            if not isinstance(tree, dict):
+                raise ProtocolError(f"laws[{i}].tree must be a map, got {type(tree).__name__}")
+            laws.append(FrontLaw(
+                tree=tree, infix=_str(infix, f"laws[{i}].infix"),
+                costs=tuple(_float(c, f"laws[{i}].costs[{j}]")
+                            for j, c in enumerate(_list(costs, f"laws[{i}].costs", max_len=64))),
+                flags=tuple(_str(f, f"laws[{i}].flags[{j}]", max_len=128)
+                            for j, f in enumerate(_list(flags, f"laws[{i}].flags", max_len=64)))))
+        run_log = body["run_log"]
+        publication = cls(run_id=_str(body["run_id"], "run_id", max_len=128), problem_hash=announced,
+                          problem=problem, generation=_int(body["generation"], "generation", minimum=-1),
+                          source=source, laws=tuple(laws),
+                          run_log=None if run_log is None else _str(run_log, "run_log"))
+        publication.control_laws()  # reject laws that break the problem's primitives or limits here
+        return publication
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrontReceipt(Message):
+    """A receiver's answer to a :class:`FrontPublication`: it took ``laws`` laws of run ``run_id``."""
+
+    SCHEMA: ClassVar[str] = _SCHEMA_PREFIX + "FrontReceipt"
+    run_id: str
+    receiver: str
+    laws: int
+
+    def _body(self) -> dict:
+        return {"run_id": self.run_id, "receiver": self.receiver, "laws": self.laws}
+
+    @classmethod
+    def _from_body(cls, body: object) -> FrontReceipt:
+        body = _map(body, "body", frozenset({"run_id", "receiver", "laws"}))
+        return cls(run_id=_str(body["run_id"], "run_id", max_len=128), receiver=check_worker_id(body["receiver"]),
+                   laws=_int(body["laws"], "laws", minimum=0))
+
+
 SCHEMAS: dict[str, type[Message]] = {
-    kind.SCHEMA: kind for kind in (ProblemAnnouncement, EvaluationRequest, EvaluationResult, ErrorReply)
+    kind.SCHEMA: kind for kind in (ProblemAnnouncement, EvaluationRequest, EvaluationResult, ErrorReply,
+                                   FrontPublication, FrontReceipt)
 }

@@ -11,13 +11,14 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from crystalbox import (
     ControlLaw,
+    Trajectory,
     Evaluation,
     FrequencyMeasure,
     IntegrationStatus,
@@ -192,18 +193,54 @@ class FastEvaluator:
         results = self._run([compile_program(law, self._positions) for law in laws])
         return [self._score(law, result) for law, result in zip(laws, results, strict=True)]
 
+    def trajectory(self, law: ControlLaw) -> Trajectory:
+        """The state (x, ẋ) of one law at the problem's sample times, from the kernel's dense output.
+
+        The same integration as :meth:`evaluate` (the x columns are the very samples its
+        measures read), with ẋ interpolated by the same Dormand–Prince dense output.
+
+        Returns
+        -------
+        crystalbox.simulation.Trajectory
+            ``states`` (n_samples, 2N) as the reference's; after a failure the samples
+            not reached are NaN, and ``t_reached`` is the last sample time reached (the
+            kernel does not report the exact time of the failing step).
+        """
+        program = compile_program(law, self._positions)
+        size = self.problem.network.size
+        states = np.empty((len(self._t_samples), 2 * size))
+        code, steps, rhs_calls = kernel.integrate(
+            self._y0, self._t_samples, *self._budget, *self._network_arrays,
+            program.ops, program.args, program.constants, states,
+        )
+        status = STATUS_BY_CODE[code]
+        finite = np.all(np.isfinite(states), axis=1)
+        if status.ok and not finite.all():  # as the reference: a non-finite sample is a failure
+            status = IntegrationStatus.NON_FINITE
+        reached = int(np.argmin(finite)) - 1 if not finite.all() else len(finite) - 1
+        states.setflags(write=False)
+        return Trajectory(t=self._t_samples.copy(), states=states, status=status,
+                          t_reached=float(self._t_samples[max(reached, 0)]), steps=int(steps),
+                          rhs_calls=int(rhs_calls))
+
     def evaluate_constants(self, law: ControlLaw, values: Sequence[Mapping[str, float]]) -> list[Evaluation]:
         """Score one law at many constant values (for the constant optimiser), in one call."""
         variants = [law.with_constants(assignment) for assignment in values]
         return self.evaluate_many(variants)
 
 
-def warm_up() -> float:
-    """Compile the kernel, or load it from numba's cache, and return the seconds it took.
+def fast_trajectory(problem: Problem) -> Callable[[ControlLaw], Trajectory]:
+    """``law -> Trajectory`` with the compiled kernel (for ``coordinator.run(trajectory_function=...)``).
 
-    Workers call this at start so that the first candidate does not pay for compilation.
+    Loads the kernel (from numba's cache) before it returns, so that a caller preparing it
+    in the background pays for that there. The function returned is thread-safe (the
+    kernel releases the GIL), so several trajectories can be computed at once.
     """
-    started = time.perf_counter()
+    _tiny_problem_evaluator().trajectory(UNCONTROLLED)
+    return FastEvaluator(problem, flag_quenching=False).trajectory
+
+
+def _tiny_problem_evaluator() -> FastEvaluator:
     single = OscillatorNetwork(
         omega=(1.0,), alpha=(0.1,), beta=(1.0,), c1=0.0, c2=0.0, kappa=((0.0,),), epsilon=((0.0,),),
         actuator=(1.0,), x_initial=(1.0,), xdot_initial=(0.0,),
@@ -212,7 +249,16 @@ def warm_up() -> float:
         name="warm-up", network=single, primitives=Primitives(sensors=("xdot0",)),
         simulation=SimulationSettings(t_end=1.0, n_samples=3),
     )
-    FastEvaluator(tiny).evaluate(UNCONTROLLED)
+    return FastEvaluator(tiny, flag_quenching=False)
+
+
+def warm_up() -> float:
+    """Compile the kernel, or load it from numba's cache, and return the seconds it took.
+
+    Workers call this at start so that the first candidate does not pay for compilation.
+    """
+    started = time.perf_counter()
+    _tiny_problem_evaluator().evaluate(UNCONTROLLED)
     elapsed = time.perf_counter() - started
     logger.info("evaluation kernel ready in %.2f s", elapsed)
     return elapsed

@@ -168,12 +168,17 @@ def integrate(
     y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
     n, linear, alpha, alpha_beta, actuator, ops, args, constants, positions,
 ):
-    """Integrate one candidate; positions x(t_k) go into ``positions`` (n_samples × N).
+    """Integrate one candidate; the samples of the state go into ``positions``.
 
+    ``positions`` has shape (n_samples, m): its m columns receive the first m state
+    components at the sample times, so m = N gives the positions x(t_k) the measures
+    need and m = 2N the whole state (x, ẋ) for trajectories. The columns are computed
+    independently from the same dense output, so the first N are the same bits either way.
     Returns ``(status, steps, rhs_calls)``. Mirrors the reference's loop order: step,
     sample, bound check, end check, step budget and pace, minimum step.
     """
     dim = 2 * n
+    stored = positions.shape[1]
     n_samples = t_samples.shape[0]
     t0 = t_samples[0]
     t_end = t_samples[n_samples - 1]
@@ -192,10 +197,10 @@ def integrate(
     error = np.empty(dim)
     scale = np.empty(dim)
     q = np.empty(7)
-    for j in range(n):
+    for j in range(stored):
         positions[0, j] = y[j]
     for k in range(1, n_samples):
-        for j in range(n):
+        for j in range(stored):
             positions[k, j] = math.nan
     rhs_calls = 1
     if not _rhs(y, k1, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
@@ -287,7 +292,7 @@ def integrate(
             x4 = x2 * x2
             for m in range(7):
                 q[m] = _P[m, 0] * x + _P[m, 1] * x2 + _P[m, 2] * x3 + _P[m, 3] * x4
-            for j in range(n):
+            for j in range(stored):
                 positions[next_sample, j] = y[j] + h * (
                     q[0] * k1[j] + q[2] * k3[j] + q[3] * k4[j] + q[4] * k5[j] + q[5] * k6[j] + q[6] * k7[j]
                 )

@@ -7,7 +7,9 @@ protocol version, an unknown problem or an invalid law gets an :class:`ErrorRepl
 a log line, and the worker keeps serving. SIGTERM or Ctrl-C withdraws the liveliness
 token first, finishes the request in hand, drops the queued ones and closes the session.
 
-Run ``python -m workers.service --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]``.
+Run ``python -m workers.service --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]
+[--bus-config FILE]``; the bus settings (TLS, user/password) default to the file named by
+``$CRYSTALBOX_BUS_CONFIG``, and a worker waiting for its router logs every 10 s.
 """
 
 from __future__ import annotations
@@ -27,8 +29,18 @@ import time
 from collections.abc import Callable, Sequence
 
 from crystalbox import Evaluation, Problem
-from crystalbox.bus import WORKER_LEASE_MS, Bus, Incoming
-from crystalbox.errors import ProtocolError
+from crystalbox.bus import (
+    BUS_CONFIG_ENV,
+    OPEN_BUS,
+    WORKER_LEASE_MS,
+    Bus,
+    BusConnectError,
+    BusSettings,
+    Incoming,
+    bus_settings_from_env,
+    load_bus_settings,
+)
+from crystalbox.errors import CrystalboxError, ProtocolError
 from crystalbox.evaluation import costs_of
 from crystalbox.keys import check_worker_id, eval_key, problem_key, worker_token_key
 from crystalbox.processes import stop_processes
@@ -163,7 +175,8 @@ _STOP = object()
 
 
 def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = None,
-               evaluator: str = "fast", stop: threading.Event | None = None) -> None:
+               evaluator: str = "fast", stop: threading.Event | None = None,
+               settings: BusSettings | None = None) -> None:
     """Serve evaluation requests on the bus at ``connect`` until ``stop`` is set (or SIGTERM/SIGINT).
 
     Parameters
@@ -178,7 +191,11 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
         ``"fast"`` (the compiled kernel) or ``"noop"`` (benchmarks of the bus alone).
     stop
         Set it to end the loop; signal handlers set it too when run in the main thread.
+        Set while the router is still awaited, the worker returns without serving.
+    settings
+        Bus authentication (:class:`~crystalbox.bus.BusSettings`); None reads ``$CRYSTALBOX_BUS_CONFIG``.
     """
+    settings = bus_settings_from_env() if settings is None else settings
     worker = check_worker_id(worker_id or default_worker_id())
     stop = stop or threading.Event()
     inbox: queue.Queue = queue.Queue()
@@ -196,7 +213,14 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
-    with Bus.client(connect, lease_ms=WORKER_LEASE_MS) as bus:
+    try:
+        bus = Bus.client(connect, lease_ms=WORKER_LEASE_MS, settings=settings, give_up=stop)
+    except BusConnectError:
+        if not stop.is_set():
+            raise
+        logger.info("worker %s: stopped before its router at %s answered", worker, connect)
+        return
+    with bus:
         problems = ProblemCache(lambda h: bus.fetch(problem_key(h, namespace), timeout=FETCH_TIMEOUT), make_evaluator)
         # The queryable first: a dispatcher that sees the token can send at once.
         queryable = bus.serve_inbox(eval_key(worker, namespace), inbox)
@@ -229,20 +253,33 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
             logger.info("worker %s stopped", worker)
 
 
-def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator: str = "fast") -> int:
+def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator: str = "fast",
+                settings: BusSettings | None = None) -> int:
     """Run ``procs`` worker processes (each its own session, token and queryable) until stopped.
 
     ``procs == 1`` runs in this process. Otherwise children are started with this
     module's entry point, and SIGTERM/SIGINT is passed on to them; returns the worst exit code.
+    ``settings`` None reads ``$CRYSTALBOX_BUS_CONFIG``; children get the settings' file
+    through that variable.
+
+    Raises
+    ------
+    ValueError
+        If ``procs < 1``, or ``settings`` were built in code (no file to hand to the children).
     """
     if procs < 1:
         raise ValueError(f"--procs must be >= 1, got {procs}")
+    settings = bus_settings_from_env() if settings is None else settings
     if procs == 1:
-        run_worker(connect, namespace=namespace, evaluator=evaluator)
+        run_worker(connect, namespace=namespace, evaluator=evaluator, settings=settings)
         return 0
+    if settings.source is None and settings != OPEN_BUS:
+        raise ValueError("worker processes need bus settings read from a file (load_bus_settings)")
+    env = dict(os.environ)
+    env[BUS_CONFIG_ENV] = settings.source or ""
     command = [sys.executable, "-m", "workers.service", "--connect", connect, "--procs", "1",
                "--namespace", namespace, "--evaluator", evaluator]
-    children = [subprocess.Popen(command) for _ in range(procs)]
+    children = [subprocess.Popen(command, env=env) for _ in range(procs)]
     stopping = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -266,14 +303,25 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--namespace", default="", help="key prefix shared with the dispatcher")
     parser.add_argument("--worker-id", default=None, help="worker id (one process only)")
     parser.add_argument("--evaluator", choices=sorted(EVALUATORS), default="fast")
+    parser.add_argument("--bus-config", metavar="FILE", default=None,
+                        help=f"bus settings (TLS, user/password; default ${BUS_CONFIG_ENV}; empty: an open bus)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
+    try:
+        if args.bus_config is None:
+            settings = bus_settings_from_env()
+        else:
+            settings = load_bus_settings(args.bus_config) if args.bus_config else OPEN_BUS
+    except CrystalboxError as error:
+        parser.error(str(error))
     if args.worker_id is not None:
         if args.procs != 1:
             parser.error("--worker-id needs --procs 1")
-        run_worker(args.connect, namespace=args.namespace, worker_id=args.worker_id, evaluator=args.evaluator)
+        run_worker(args.connect, namespace=args.namespace, worker_id=args.worker_id, evaluator=args.evaluator,
+                   settings=settings)
         return 0
-    return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator)
+    return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator,
+                       settings=settings)
 
 
 if __name__ == "__main__":

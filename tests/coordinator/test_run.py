@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from coordinator import Progress, run
+from coordinator import Progress, format_replay, read_run_log, run
 from crystalbox.bus import free_tcp_endpoint
 from crystalbox.config import ConstantOptimizer
 from crystalbox.dispatch import DispatchSettings
@@ -95,6 +95,21 @@ def test_front_is_byte_identical_in_process_one_two_workers_and_a_worker_killed(
         assert killed.is_set(), "the victim received work in generation 1 and was killed"
         assert processes["victim"].wait(timeout=10) == -signal.SIGKILL
         assert result.front_json.read_bytes() == expected
+        # /worker: both joined before generation 0's work; the victim's work in generation 1 was handed
+        # back, either when its token went (lost) or when its request ended unanswered (redispatch).
+        log = read_run_log(result.run_log)
+        events = [m.record for m in log.messages if m.topic == "/worker"]
+        joins = [(e["worker"], e["generation"]) for e in events if e["kind"] == "join"]
+        assert sorted(joins) == [("survivor", 0), ("victim", 0)]
+        victim = [e for e in events if e["worker"] == "victim" and e["kind"] != "join"]
+        assert {e["kind"] for e in victim} <= {"lost", "redispatch", "leave"} and victim
+        assert all(e["generation"] == 1 for e in victim)
+        assert sum(len(e["task_ids"]) for e in victim if e["kind"] in ("lost", "redispatch")) >= 1
+        assert not any(e["worker"] == "survivor" and e["kind"] != "join" for e in events)
+        rows = log.generations
+        assert rows[0].workers == 2 and rows[2].workers == 1  # generation 1 may end before the token goes
+        assert rows[1].workers_lost == sum(e["kind"] == "lost" for e in victim)
+        assert "workers" in format_replay(log).splitlines()[1]
     finally:
         for process in processes.values():
             if process.poll() is None:

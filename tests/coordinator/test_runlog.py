@@ -1,4 +1,5 @@
-"""The MCAP run log: channels and schemas, per-generation flush, truncation, replay, resume (also after kill -9)."""
+"""The MCAP run log: channels and schemas, trajectories, the analysis log beside it, errors of the
+command, per-generation flush, truncation, replay, resume (also after kill -9)."""
 
 from __future__ import annotations
 
@@ -11,16 +12,25 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
+import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.writer import Writer
 
 from coordinator import Progress, run
 from coordinator.replay import RunLogError, format_replay, read_run_log, replay_json
-from coordinator.runlog import SCHEMAS
+from coordinator.runlog import SCHEMAS, subsample_indices
+from crystalbox import cli
+from crystalbox.config import search_problem
+from crystalbox.frequency import kuramoto_order_parameter
+from crystalbox.runlog import AnalysisLogWriter, LogKind, analysis_log_path, read_analysis_log, read_log
+from workers.fast import fast_trajectory
 from workers.service import fast_evaluator
 
 ROOT = Path(__file__).resolve().parents[2]
 KILL_DEADLINE = 60.0
+POINTS, PREVIEW = 300, 40
 
 
 class Stop(Exception):
@@ -35,7 +45,8 @@ def config(short_sync):
 @pytest.fixture(scope="module")
 def uninterrupted(config, tmp_path_factory):
     return run(config, out_dir=tmp_path_factory.mktemp("a"), workers=0, local_evaluator=fast_evaluator,
-               config_toml="# the text\n")
+               config_toml="# the text\n", trajectory_function=fast_trajectory, trajectory_points=POINTS,
+               preview_points=PREVIEW)
 
 
 def _stop_at(generation: int):
@@ -45,7 +56,7 @@ def _stop_at(generation: int):
     return progress
 
 
-def test_every_channel_has_schema_valid_json_and_the_file_is_chunked_zstd_and_indexed(uninterrupted):
+def test_every_channel_has_its_schema_and_the_file_is_chunked_zstd_and_indexed(uninterrupted):
     path = uninterrupted.front_json.parent / "run.mcap"
     with open(path, "rb") as stream:
         reader = make_reader(stream)
@@ -53,14 +64,17 @@ def test_every_channel_has_schema_valid_json_and_the_file_is_chunked_zstd_and_in
         assert summary is not None and summary.chunk_indexes
         assert {c.compression for c in summary.chunk_indexes} == {"zstd"}
         assert {s.encoding for s in summary.schemas.values()} == {"jsonschema"}
-        assert {c.message_encoding for c in summary.channels.values()} == {"json"}
+        assert {c.topic: c.message_encoding for c in summary.channels.values()} == \
+            {topic: "msgpack" if topic == "/trajectory" else "json" for topic in SCHEMAS}
         topics: dict[str, list[dict]] = {}
         for schema, channel, message in reader.iter_messages():
             assert json.loads(schema.data) == SCHEMAS[channel.topic]
             assert message.log_time > 0 and message.publish_time > 0
-            topics.setdefault(channel.topic, []).append(json.loads(message.data))
+            decode = msgpack.unpackb if channel.message_encoding == "msgpack" else json.loads
+            topics.setdefault(channel.topic, []).append(decode(message.data))
         (metadata,) = list(reader.iter_metadata())
-    assert set(topics) == set(SCHEMAS) and len(topics["/run"]) == len(topics["/front"]) == 1
+    # In process there are no workers: every channel but /worker has messages.
+    assert set(topics) == set(SCHEMAS) - {"/worker"} and len(topics["/run"]) == len(topics["/front"]) == 1
     for topic, records in topics.items():
         for record in records:
             assert set(SCHEMAS[topic]["required"]) <= set(record), topic
@@ -68,23 +82,132 @@ def test_every_channel_has_schema_valid_json_and_the_file_is_chunked_zstd_and_in
     assert topics["/run"][0]["config_toml"] == "# the text\n" and topics["/run"][0]["resumed_from"] is None
     assert topics["/front"][0]["front"] == json.loads(uninterrupted.front_json.read_text())
     assert len(topics["/evaluation"]) == sum(g.asked for g in uninterrupted.generations)
+    assert len(topics["/generation"]) == len(uninterrupted.generations)
+    assert len(topics["/trajectory"]) == len(topics["/trajectory/preview"]) == len(uninterrupted.front)
+
+
+def test_trajectories_are_the_front_laws_subsampled(config, uninterrupted):
+    problem = search_problem(config)
+    log = read_run_log(uninterrupted.front_json.parent / "run.mcap")
+    previews = read_log(log.path, topics=["/trajectory/preview"]).records("/trajectory/preview")
+    assert [t["law"] for t in log.trajectories] == [m["law"] for m in log.front]
+    simulate = fast_trajectory(problem)
+    n = problem.simulation.n_samples
+    keep, keep_preview = subsample_indices(n, POINTS), subsample_indices(n, PREVIEW)
+    assert (keep[0], keep[-1], len(keep), len(keep_preview)) == (0, n - 1, POINTS, PREVIEW)
+    for member, record, preview in zip(uninterrupted.front, log.trajectories, previews, strict=True):
+        assert record["tree"]["constants"] == dict(member.law.constants)  # fitted constants, as on the front
+        trajectory = simulate(member.law)
+        assert record["status"] == trajectory.status.code and (record["samples"], record["points"]) == (n, POINTS)
+        # msgpack float64 is exact: the logged samples are the kernel's samples.
+        assert np.array_equal(record["t"], trajectory.t[keep])
+        assert np.array_equal(np.array(record["x"]).T, trajectory.x[keep], equal_nan=True)
+        assert np.array_equal(np.array(record["xdot"]).T, trajectory.xdot[keep], equal_nan=True)
+        if trajectory.status.ok:
+            r = kuramoto_order_parameter(trajectory.x)  # on all samples, then subsampled
+            assert np.array_equal(record["r"], r[keep]) and 0 <= min(record["r"]) <= max(record["r"]) <= 1 + 1e-12
+        assert preview["points"] == PREVIEW and preview["t"] == [record_t for record_t in trajectory.t[keep_preview]]
+        assert np.array_equal(np.array(preview["x"], dtype=float).T, trajectory.x[keep_preview], equal_nan=True)
 
 
 def test_replay_matches_the_run_result(uninterrupted):
     log = read_run_log(uninterrupted.front_json.parent / "run.mcap")
-    assert not log.truncated and log.seed == uninterrupted.seed
+    assert not log.truncated and log.seed == uninterrupted.seed and log.analysis_path is None
     assert [(r.generation, r.asked, r.evaluations, r.cache_hits, r.evaluated, r.best_first_cost, r.front_size)
             for r in log.generations] == \
         [(g.generation, g.asked, g.asked, g.cache_hits, g.evaluated, g.best_first_cost, g.front_size)
          for g in uninterrupted.generations]
+    assert all(r.workers is None for r in log.generations)  # in process
     assert (log.evaluations, log.cache_hits) == (uninterrupted.evaluations, uninterrupted.cache_hits)
     assert list(log.front) == json.loads(uninterrupted.front_json.read_text())
     summary = replay_json(log)
     assert json.loads(json.dumps(summary)) == summary and summary["finished"]
-    assert len(format_replay(log).splitlines()) == 1 + 1 + len(log.generations) + 1 + len(log.front)
+    assert len(summary["trajectories"]) == len(log.front)
+    # header, table header, one row per generation, "final front:", the front, the trajectory line
+    assert len(format_replay(log).splitlines()) == 1 + 1 + len(log.generations) + 1 + len(log.front) + 1
     assert "generation 2:" in format_replay(log, generation=2)
     with pytest.raises(ValueError, match="not in the log"):
         format_replay(log, generation=99)
+
+
+def _continuation_json() -> dict:
+    """A real ContinuationResult.to_json(): the analysis package's own result type, built by hand."""
+    from analysis.branches import Branch, ContinuationResult, EndReason, PointKind, SpecialPoint
+
+    fold = SpecialPoint(kind=PointKind.FOLD, parameter="k", value=0.25, state=(1.0, 1.2, 0.3), located=True,
+                        bracket=(0.24, 0.26), residual=1e-12, eigenvalues=(0j, -1 + 0j, -2 + 0j), branch=0,
+                        meaning="stable locked state loses stability (fold)")
+    branch = Branch(parameter="k", values=np.array([0.1, 0.25]), states=np.array([[1.0, 1.1, 0.2], [1.0, 1.2, 0.3]]),
+                    eigenvalues=np.array([[-0.1, -1, -2], [0, -1, -2]], dtype=complex),
+                    stable=np.array([True, False]), unstable_count=np.array([0, 0]), special_points=(fold,),
+                    ends=(EndReason.PARAMETER_BOUND, EndReason.MAX_STEPS))
+    return ContinuationResult(parameter="k", bounds=(0.0, 1.0), state_names=("R0", "R1", "psi1"),
+                              fixed={"c2": 0.1, "gamma": float("nan")}, branches=(branch,)).to_json()
+
+
+def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tmp_path):
+    run_log = tmp_path / "run.mcap"
+    run_log.write_bytes((uninterrupted.front_json.parent / "run.mcap").read_bytes())
+    log = read_run_log(run_log)
+    continuation = _continuation_json()
+    records = [{"run_id": log.run_id, "front_index": i, "source": "replay", "status": "ok",
+                "law": {"tree": member["tree"], "infix": member["law"]},
+                "simplified": {"infix": member["law"], "latex": "u", "tree": None},
+                "averaged_equations": {"variables": ["R0", "R1", "psi1"],
+                                       "equations": [{"lhs": "\\dot R_0", "rhs": "\\frac{R_0}{2}"}]},
+                "equilibria": [{"state": [1.0, 1.2, 0.3], "stable": True, "eigenvalues": [[-0.1, 0.0]]}],
+                "continuation": [continuation],
+                "critical_values": [{"parameter": "k", "value": 0.25, "meaning": "fold: locking lost"}],
+                "floquet": {"verdict": "stable", "multipliers": [[0.5, 0.0]], "message": None},
+                "report": f"report-{i}.md"} for i, member in enumerate(log.front)]
+    with AnalysisLogWriter(analysis_log_path(run_log), run_id=log.run_id, run_log=run_log) as writer:
+        for record in records:
+            writer.write("/analysis", record)
+        with pytest.raises(RunLogError, match="lacks law"):
+            writer.write("/analysis", {"run_id": log.run_id, "status": "ok"})
+    assert analysis_log_path(run_log) == tmp_path / "analysis.mcap"
+    assert [dict(r) for r in read_analysis_log(tmp_path / "analysis.mcap")] == records
+    assert read_analysis_log(tmp_path / "analysis.mcap")[0]["continuation"][0]["special_points"][0]["kind"] == "fold"
+    contents = read_log(tmp_path / "analysis.mcap")
+    assert contents.kind is LogKind.ANALYSIS and contents.metadata["crystalbox.analysis"]["run_id"] == log.run_id
+    with pytest.raises(RunLogError, match="not a run log"):
+        read_log(tmp_path / "analysis.mcap", LogKind.RUN)
+    replayed = read_run_log(run_log)
+    assert replayed.analysis_path == tmp_path / "analysis.mcap" and len(replayed.analysis) == len(log.front)
+    text = format_replay(replayed)
+    assert f"analysis ({tmp_path / 'analysis.mcap'}): {len(log.front)} law(s)" in text
+    assert "k = 0.25: fold: locking lost" in text and "report report-0.md" in text
+    assert replay_json(replayed)["analysis"] == records
+
+
+def _foreign_mcap(path: Path, *, profile: str, library: str) -> None:
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile=profile, library=library)
+        schema = writer.register_schema(name="x", encoding="jsonschema", data=b"{}")
+        channel = writer.register_channel(topic="/run", message_encoding="json", schema_id=schema)
+        writer.add_message(channel_id=channel, log_time=1, data=b"{}", publish_time=1)
+        writer.finish()
+
+
+@pytest.mark.parametrize("case, expected", [
+    ("text", "is not an MCAP file"),
+    ("version", "of format version 2; this crystalbox reads version 1"),
+    ("profile", "is an MCAP file but not a crystalbox log"),
+    ("missing", "No such file"),
+])
+def test_replay_of_a_bad_file_is_a_one_line_error_and_exit_2(case, expected, tmp_path, capsys):
+    path = tmp_path / "run.mcap"
+    if case == "text":
+        path.write_text("generation,best\n0,0.5\n" * 20)
+    elif case == "version":
+        _foreign_mcap(path, profile="crystalbox", library="crystalbox run log 2")
+    elif case == "profile":
+        _foreign_mcap(path, profile="ros2", library="rosbag2")
+    assert cli.main(["replay", str(path)]) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    assert captured.err.count("\n") == 1 and captured.err.startswith("crystalbox: error: ") and expected in captured.err
 
 
 def test_each_generation_is_on_disk_while_the_writer_is_open(config, tmp_path):

@@ -1,0 +1,257 @@
+"""Result types of the continuation engine: branches, special points, two-parameter curves.
+
+These types are shared by the continuation engine (:mod:`analysis.continuation`), the
+bifurcation detector (:mod:`analysis.bifurcation`), the two-parameter continuation
+(:mod:`analysis.two_parameter`), a second engine (AUTO-07p) and the report writer; they
+hold plain arrays and numbers only, so a result can be serialised with :meth:`to_json`.
+
+State vectors are ordered ``(R0, ..., R_{N-1}, psi1, ..., psi_{N-1})`` as in
+:class:`analysis.averaging.AveragedSystem`; phases along a branch are continuous (not
+wrapped), so a branch that closes modulo 2π may end at a phase shifted by 2π.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class PointKind(enum.StrEnum):
+    """Kind of a special point on a branch."""
+
+    FOLD = "fold"  # limit point: the parameter turns along the branch, det(F_x) = 0
+    HOPF = "hopf"  # a complex-conjugate pair crosses the imaginary axis
+    BRANCH = "branch"  # det(F_x) = 0 without a parameter turn: several branches cross
+    ENDPOINT = "endpoint"  # where a branch stops; the reason is in SpecialPoint.end_reason
+
+
+class EndReason(enum.StrEnum):
+    """Why a branch stops."""
+
+    PARAMETER_BOUND = "parameter_bound"
+    CLOSED = "closed"  # the branch returned to its start (isola / closed loop)
+    # An amplitude reached 0: polar coordinates are singular there; the locked state is
+    # born from / dies into the trivial state. Not a fold.
+    ZERO_AMPLITUDE = "zero_amplitude"
+    MAX_STEPS = "max_steps"
+    CORRECTOR_FAILED = "corrector_failed"  # Newton failed at the minimum step
+
+    @property
+    def message(self) -> str:
+        """A readable sentence for reports."""
+        return _END_MESSAGES[self]
+
+
+_END_MESSAGES = {
+    EndReason.PARAMETER_BOUND: "parameter bound reached",
+    EndReason.CLOSED: "the branch closed on itself (closed loop / isola)",
+    EndReason.ZERO_AMPLITUDE: (
+        "an amplitude reached zero: the locked state is born from (or dies into) the trivial state"
+    ),
+    EndReason.MAX_STEPS: "step budget exhausted: increase max_steps",
+    EndReason.CORRECTOR_FAILED: "Newton corrector failed at the minimum step: decrease min_step or loosen tolerance",
+}
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no NaN/inf: map them to null."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class SpecialPoint:
+    """A detected bifurcation or end point on a branch.
+
+    Attributes
+    ----------
+    kind
+        Fold, Hopf, branch point or end point.
+    parameter
+        Name of the continuation parameter (``"k"``, ``"c2"``, ``"gamma"``, ...).
+    value
+        The parameter's value at the point.
+    state
+        ``(R0..R_{N-1}, psi1..psi_{N-1})`` at the point.
+    located
+        True when located by bisection / Newton on the augmented system to 1e-8 in the
+        parameter; False when only bracketed.
+    bracket
+        Parameter values of the two branch points around it.
+    residual
+        Max-norm of F (and of the augmented system's extra equation) at the point.
+    eigenvalues
+        Eigenvalues of the Jacobian at the point, by decreasing real part.
+    branch
+        Index into :attr:`ContinuationResult.branches`.
+    meaning
+        A sentence in terms of stability change.
+    end_reason
+        For end points only.
+    engine
+        ``"crystalbox"`` or ``"auto07p"``.
+    """
+
+    kind: PointKind
+    parameter: str
+    value: float
+    state: tuple[float, ...]
+    located: bool
+    bracket: tuple[float, float]
+    residual: float
+    eigenvalues: tuple[complex, ...]
+    branch: int
+    meaning: str
+    end_reason: EndReason | None = None
+    engine: str = "crystalbox"
+
+    def to_json(self) -> dict:
+        """Plain-JSON form (keys ``kind``, ``param``, ``state``, ``located`` are a fixed contract)."""
+        return {
+            "kind": str(self.kind),
+            "param": _finite(self.value),
+            "state": [_finite(s) for s in self.state],
+            "located": bool(self.located),
+            "bracket": [_finite(b) for b in self.bracket],
+            "residual": _finite(self.residual),
+            "eigenvalues": [[_finite(complex(e).real), _finite(complex(e).imag)] for e in self.eigenvalues],
+            "branch": int(self.branch),
+            "meaning": self.meaning,
+            "end_reason": None if self.end_reason is None else str(self.end_reason),
+            "engine": self.engine,
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Branch:
+    """One continued branch of equilibria, stored as arrays ordered along the branch.
+
+    Attributes
+    ----------
+    parameter
+        Name of the continuation parameter.
+    values
+        ``(n,)`` parameter along the branch.
+    states
+        ``(n, d)`` states along the branch.
+    eigenvalues
+        ``(n, d)`` complex, each row sorted by decreasing real part.
+    stable
+        ``(n,)`` bool: every real part negative.
+    unstable_count
+        ``(n,)`` int: eigenvalues with positive real part.
+    special_points
+        Detected points on this branch, in branch order (end points included).
+    ends
+        Why the branch stops at its first and at its last point.
+    """
+
+    parameter: str
+    values: np.ndarray
+    states: np.ndarray
+    eigenvalues: np.ndarray
+    stable: np.ndarray
+    unstable_count: np.ndarray
+    special_points: tuple[SpecialPoint, ...]
+    ends: tuple[EndReason, EndReason]
+
+    def __len__(self) -> int:
+        return int(self.values.shape[0])
+
+    def to_json(self) -> dict:
+        """Plain-JSON form (keys ``param``, ``states``, ``stable`` are a fixed contract)."""
+        return {
+            "parameter": self.parameter,
+            "param": [_finite(v) for v in self.values],
+            "states": [[_finite(s) for s in row] for row in self.states],
+            "stable": [bool(s) for s in self.stable],
+            "unstable_count": [int(u) for u in self.unstable_count],
+            "ends": [str(e) for e in self.ends],
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class ContinuationResult:
+    """All branches found in one parameter, with their special points.
+
+    Attributes
+    ----------
+    parameter
+        Name of the continuation parameter.
+    bounds
+        ``(low, high)`` parameter interval.
+    state_names
+        Names of the state components, e.g. ``("R0", "R1", "psi1")``.
+    fixed
+        The other parameter values used.
+    branches
+        The branches; :attr:`SpecialPoint.branch` indexes into this.
+    engine
+        ``"crystalbox"`` or ``"auto07p"``.
+    """
+
+    parameter: str
+    bounds: tuple[float, float]
+    state_names: tuple[str, ...]
+    fixed: dict[str, float]
+    branches: tuple[Branch, ...]
+    engine: str = "crystalbox"
+
+    @property
+    def special_points(self) -> tuple[SpecialPoint, ...]:
+        """Special points of all branches, ordered by parameter value."""
+        points = [p for b in self.branches for p in b.special_points]
+        return tuple(sorted(points, key=lambda p: (p.value, p.branch, str(p.kind))))
+
+    def to_json(self) -> dict:
+        """Plain-JSON form: ``parameter, bounds, state_names, fixed, engine, branches, special_points``."""
+        return {
+            "parameter": self.parameter,
+            "bounds": [float(self.bounds[0]), float(self.bounds[1])],
+            "state_names": list(self.state_names),
+            "fixed": {k: _finite(v) for k, v in self.fixed.items()},
+            "engine": self.engine,
+            "branches": [b.to_json() for b in self.branches],
+            "special_points": [p.to_json() for p in self.special_points],
+        }
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class Curve:
+    """Two-parameter continuation of a fold or Hopf point.
+
+    Attributes
+    ----------
+    kind
+        FOLD or HOPF.
+    parameters
+        The two parameter names, e.g. ``("c2", "k")``; columns of :attr:`values`.
+    values
+        ``(n, 2)`` parameter pairs along the curve.
+    states
+        ``(n, d)`` states along the curve.
+    ends
+        Why the curve stops at its first and at its last point.
+    """
+
+    kind: PointKind
+    parameters: tuple[str, str]
+    values: np.ndarray
+    states: np.ndarray
+    ends: tuple[EndReason, EndReason]
+
+    def __len__(self) -> int:
+        return int(self.values.shape[0])
+
+    def to_json(self) -> dict:
+        """Plain-JSON form."""
+        return {
+            "kind": str(self.kind),
+            "parameters": list(self.parameters),
+            "values": [[_finite(v) for v in row] for row in self.values],
+            "states": [[_finite(s) for s in row] for row in self.states],
+            "ends": [str(e) for e in self.ends],
+        }

@@ -1,0 +1,311 @@
+"""The analysis report: ``report.md`` with the equations, critical values and figures.
+
+:func:`write_report` takes the studies of a front (:mod:`analysis.study`) and writes,
+into one directory, a Markdown report and the PNG figures it links: for each law the
+bifurcation diagrams against its parameter at several couplings and against the coupling
+at several parameter values, the (c, parameter) plane, and the Kuramoto order parameter
+controlled against uncontrolled; once, the Arnold tongue of the uncontrolled system.
+It also returns each law's ``/analysis`` log record (:func:`analysis_record`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from crystalbox import Problem, law_to_wire, to_infix
+
+from .branches import ContinuationResult
+from .figures import arnold_tongue_figure, bifurcation_figure, kuramoto_figure, parameter_plane_figure
+from .study import LawStudy, locked_at
+from .tongue import ArnoldTongue
+
+#: |ΔΩ| below this is drawn as locked in the Arnold tongue.
+TONGUE_THRESHOLD = 2e-3
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class FrontReport:
+    """What :func:`write_report` wrote: the Markdown file and every figure."""
+
+    path: Path
+    figures: tuple[Path, ...]
+
+
+def stable_intervals(result: ContinuationResult, samples: int = 2001) -> list[tuple[float, float]]:
+    """Parameter intervals where a stable locked state exists, read off the branches."""
+    low, high = result.bounds
+    grid = np.linspace(low, high, samples)
+    locked = np.array([locked_at(result, v) for v in grid])
+    intervals = []
+    start = None
+    for value, flag in zip(grid, locked):
+        if flag and start is None:
+            start = value
+        if not flag and start is not None:
+            intervals.append((float(start), float(previous)))
+            start = None
+        previous = value
+    if start is not None:
+        intervals.append((float(start), float(grid[-1])))
+    return intervals
+
+
+def _interval_text(intervals: Sequence[tuple[float, float]], name: str) -> str:
+    if not intervals:
+        return f"no stable locked state for {name} in the range studied"
+    parts = [f"[{a:.4g}, {b:.4g}]" for a, b in intervals]
+    return f"a stable locked state exists for {name} ∈ " + " ∪ ".join(parts)
+
+
+def _figures(study: LawStudy, directory: Path) -> dict[str, Path]:
+    made: dict[str, Path] = {}
+    stem = f"law{study.index}"
+    name = study.law_parameter or "k"
+    if study.law_family or study.law_continuation is not None:
+        family = [(f"c = {c:.4g}", r) for c, r in study.law_family] or [("nominal c", study.law_continuation)]
+        made["law_parameter"] = bifurcation_figure(
+            family, directory / f"{stem}-vs-{name}.png",
+            title=f"law {study.index}: stationary states of the averaged system against {name}",
+        )
+    if study.coupling_family or study.coupling_continuation is not None:
+        family = [(f"{name} = {p:.4g}", r) for p, r in study.coupling_family] or [
+            (f"{name} nominal", study.coupling_continuation)]
+        made["coupling"] = bifurcation_figure(
+            family, directory / f"{stem}-vs-c.png",
+            title=f"law {study.index}: stationary states of the averaged system against c",
+        )
+    if study.curves or study.contours is not None:
+        grid = contours = None
+        if study.contours is not None:
+            data = study.contours  # rows: c, columns: the law parameter
+            grid = (data.rows, data.columns)
+            contours = {name: data.component(name).T for name in data.state_names}
+        made["plane"] = parameter_plane_figure(
+            study.curves, directory / f"{stem}-plane.png",
+            title=f"law {study.index}: the (c, {name}) plane", grid=grid, contours=contours,
+            axis_names=("c", name),
+        )
+    if study.kuramoto is not None:
+        trace = study.kuramoto
+        made["kuramoto"] = kuramoto_figure(
+            trace.t, trace.controlled, trace.uncontrolled, directory / f"{stem}-kuramoto.png",
+            title=f"law {study.index}: {study.infix}",
+        )
+    return made
+
+
+def _equations(study: LawStudy) -> list[str]:
+    analysis = study.analysis
+    lines = []
+    latex = analysis.system.latex()
+    if latex:
+        lines.append("$$")
+        lines.append(r"\begin{aligned}")
+        lines.extend(line.replace(" = ", " &= ", 1) + r" \\" for line in latex)
+        lines.append(r"\end{aligned}")
+        lines.append("$$")
+    else:
+        lines.append(
+            f"No closed form (the law is not a polynomial in the sensors): the averages are computed by the "
+            f"trapezoid rule over the fast phase with {analysis.system.quadrature_nodes} nodes."
+        )
+    return lines
+
+
+def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> list[str]:
+    lines = [f"## Law {study.index}: `{study.infix}`", ""]
+    analysis = study.analysis
+    if analysis is None:
+        lines += ["The law could not be analysed:", "", *(f"- {note}" for note in study.notes), ""]
+        return lines
+    prepared = analysis.prepared
+    lines += [
+        f"- simplified: ${prepared.latex}$ — {prepared.description}",
+        f"- continuation parameter: `{study.law_parameter}` (nominal {study.nominal[study.law_parameter]:.6g});"
+        f" coupling c = {study.nominal['c']:.6g}",
+        f"- averaged prediction at the nominal parameters: "
+        f"{'synchronised (a stable locked state exists)' if analysis.synchronised else 'not synchronised'}",
+        "",
+        "Averaged amplitude/phase equations (first-order averaging, reference frequency ω̄ = mean ωⱼ):",
+        "",
+        *_equations(study),
+        "",
+        "Equilibria at the nominal parameters:",
+        "",
+        "| state | stability | largest Re λ |",
+        "|---|---|---|",
+    ]
+    for equilibrium in analysis.search.equilibria:
+        if equilibrium.trivial:
+            state = "trivial (all amplitudes 0)"
+        else:
+            state = ", ".join(f"{n} = {v:.5g}" for n, v in zip(analysis.system.state_names, equilibrium.state))
+        growth = max(v.real for v in equilibrium.eigenvalues)
+        lines.append(f"| {state} | {equilibrium.stability.value} | {growth:+.3e} |")
+    lines.append("")
+    for result in (study.law_continuation, study.coupling_continuation):
+        if result is not None:
+            label = "c" if result.parameter in ("c", "c2") else result.parameter
+            lines.append(f"- {_interval_text(stable_intervals(result), label)} "
+                         f"(range studied [{result.bounds[0]:.4g}, {result.bounds[1]:.4g}]).")
+    lines.append("")
+    if study.critical:
+        lines += ["Critical values (where a stable locked state appears or disappears):", "",
+                  "| parameter | value | kind | located | meaning | direct simulation |", "|---|---|---|---|---|---|"]
+        for point in study.critical:
+            check = point.confirmation
+            verdict = "not run" if check is None else check.sentence
+            label = "c" if point.parameter in ("c", "c2") else point.parameter
+            lines.append(f"| {label} | {point.value:.8g} | {point.point.kind} | {'yes' if point.point.located else 'no'}"
+                         f" | {point.meaning} = {point.value:.6g} | {verdict} |")
+        lines.append("")
+    else:
+        lines += ["No parameter value in the ranges studied changes whether a stable locked state exists.", ""]
+    points = [p for r in (study.law_continuation, study.coupling_continuation) if r is not None
+              for p in r.special_points]
+    if points:
+        lines += ["All special points found:", "", "| parameter | value | kind | located | meaning |",
+                  "|---|---|---|---|---|"]
+        for p in points:
+            label = "c" if p.parameter in ("c", "c2") else p.parameter
+            lines.append(f"| {label} | {p.value:.8g} | {p.kind} | {'yes' if p.located else 'no'} | {p.meaning} |")
+        lines.append("")
+    if study.floquet is not None:
+        f = study.floquet
+        if f.converged:
+            moduli = ", ".join(f"{abs(m):.6f}" for m in f.nontrivial_multipliers)
+            lines.append(f"- Floquet (full system, shooting): periodic orbit of period {f.period:.6g} "
+                         f"(frequency {f.frequency:.6g}); non-trivial multipliers |μ| = {moduli}: "
+                         f"**{f.stability.value}**; trivial multiplier error {f.trivial_error:.1e}.")
+        else:
+            lines.append(f"- Floquet (full system, shooting): {f.status.code} — {f.message}")
+    if study.kuramoto is not None:
+        k = study.kuramoto
+        lines.append(f"- Kuramoto order parameter after the transient: mean r = {k.window_mean(k.controlled):.4f} "
+                     f"controlled, {k.window_mean(k.uncontrolled):.4f} uncontrolled.")
+    lines.append("")
+    captions = {
+        "law_parameter": f"stationary states against {study.law_parameter} at several couplings "
+                         "(solid stable, dashed unstable)",
+        "coupling": "stationary states against c at several parameter values",
+        "plane": f"fold/Hopf curves and contour lines in the (c, {study.law_parameter}) plane",
+        "kuramoto": "Kuramoto order parameter r(t), controlled (green) and uncontrolled (blue)",
+    }
+    for key, path in figures.items():
+        lines += [f"![{captions[key]}]({path.relative_to(directory).as_posix()})", "", f"*{captions[key]}*", ""]
+    for note in study.notes:
+        lines.append(f"> note: {note}")
+    lines += ["", f"(analysed in {study.seconds:.1f} s)", ""]
+    return lines
+
+
+def write_report(
+    directory: str | Path,
+    problem: Problem,
+    studies: Sequence[LawStudy],
+    *,
+    title: str,
+    tongue: ArnoldTongue | None = None,
+) -> FrontReport:
+    """Write ``report.md`` and its figures into ``directory`` (created if missing)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    network = problem.network
+    lines = [
+        f"# {title}",
+        "",
+        f"Problem `{problem.name}`: {network.size} van der Pol oscillators, ω = "
+        f"{', '.join(f'{w:.6g}' for w in network.omega)}, α = {', '.join(f'{a:g}' for a in network.alpha)}, "
+        f"β = {', '.join(f'{b:g}' for b in network.beta)}, coupling c1 = {network.c1:g}, c2 = c = {network.c2:g}.",
+        "",
+        "Each law is simplified, averaged (Krylov–Bogoliubov, first order), and the stationary states of the "
+        "averaged amplitude/phase system are continued (pseudo-arclength) in the law's parameter and in the "
+        "coupling; folds, Hopf and branch points are located on the augmented systems; critical values are "
+        "checked by simulating the full system just below and just above them.",
+        "",
+        "| # | law | critical values | Floquet |",
+        "|---|---|---|---|",
+    ]
+    for study in studies:
+        values = "; ".join(
+            f"{'c' if p.parameter in ('c', 'c2') else p.parameter}* = {p.value:.4g}"
+            f"{'' if p.confirmation is None else (' ✓' if p.confirmation.confirmed else ' ✗')}"
+            for p in study.critical
+        ) or "none"
+        verdict = "—" if study.floquet is None else (
+            study.floquet.stability.value if study.floquet.converged else study.floquet.status.code)
+        lines.append(f"| {study.index} | `{study.infix}` | {values} | {verdict} |")
+    lines += ["", "(✓ confirmed, ✗ not confirmed by direct simulation)", ""]
+    if tongue is not None:
+        path = arnold_tongue_figure(tongue, directory / "arnold-tongue.png",
+                                    title="uncontrolled system: observed |ΔΩ|", threshold=TONGUE_THRESHOLD)
+        written.append(path)
+        lines += ["## The uncontrolled system", "",
+                  f"![Arnold tongue]({path.name})", "",
+                  f"*Arnold tongue: observed |ΔΩ| of the uncontrolled pair over detuning and coupling; white: "
+                  f"|ΔΩ| ≤ {TONGUE_THRESHOLD:g}; dashed: Adler's |Δω| = c.*", ""]
+    for study in studies:
+        figures = _figures(study, directory) if study.analysis is not None else {}
+        written.extend(figures.values())
+        lines += _law_section(study, figures, directory)
+    path = directory / "report.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return FrontReport(path=path, figures=tuple(written))
+
+
+def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path | None) -> dict:
+    """The ``/analysis`` log record of one law (schema in :mod:`crystalbox.runlog`)."""
+    analysis = study.analysis
+    record: dict = {
+        "run_id": run_id,
+        "front_index": study.index,
+        "source": source,
+        "status": "ok" if analysis is not None else "failed",
+        "message": "; ".join(study.notes) or None,
+        "law": {"tree": law_to_wire(study.law), "infix": to_infix(study.law)},
+        "seconds": study.seconds,
+        "report": None if report is None else str(report),
+    }
+    if analysis is not None:
+        system = analysis.system
+        record["simplified"] = {"infix": str(analysis.prepared.folded), "latex": analysis.prepared.latex, "tree": None}
+        record["averaged_equations"] = {
+            "variables": list(system.state_names),
+            "equations": [{"lhs": line.split(" = ", 1)[0], "rhs": line.split(" = ", 1)[1]}
+                          for line in system.latex()],
+            "parameters": {n: _number(v) for n, v in system.parameters.items()},
+        }
+        record["equilibria"] = [
+            {"state": [_number(math.nan if v is None else v) for v in e.state],
+             "state_names": list(system.state_names),
+             "stable": e.stable,
+             "eigenvalues": [[_number(v.real), _number(v.imag)] for v in e.eigenvalues],
+             "kind": "trivial" if e.trivial else "locked"}
+            for e in analysis.search.equilibria
+        ]
+    record["continuation"] = [r.to_json() for r in (study.law_continuation, study.coupling_continuation)
+                              if r is not None]
+    record["curves"] = [c.to_json() for c in study.curves]
+    record["critical_values"] = [p.to_json() for p in study.critical]
+    if study.floquet is not None:
+        f = study.floquet
+        record["floquet"] = {
+            "verdict": f.stability.value if f.converged else f.status.code,
+            "multipliers": [[_number(m.real), _number(m.imag)] for m in f.multipliers],
+            "message": f.message,
+        }
+    return record
+
+
+def _number(value: float) -> float | str:
+    value = float(value)
+    if math.isfinite(value):
+        return value
+    return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+
