@@ -2,9 +2,11 @@
 
 It imports :mod:`crystalbox` only and reads fronts from the bus or the run log.
 
-Analysis I (this package today): from a found control law to its averaged
-amplitude/phase equations, their equilibria and stability, and a synchronisation
-prediction checked against the full simulation.
+Analysis I: from a found control law to its averaged amplitude/phase equations, their
+equilibria and stability, and a synchronisation prediction checked against the full
+simulation. Analysis II: continuation and bifurcation analysis of those equations, a
+second engine (AUTO-07p), Floquet multipliers of the full system, direct-simulation
+checks of critical values, and the report and service for a whole front.
 
 * :func:`prepare_law` — fold constants, simplify, classify ("linear velocity feedback on
   oscillator 0 with gain 26.01"), effective linear coefficients (the paper's a0, a1, c0, c1).
@@ -14,11 +16,25 @@ prediction checked against the full simulation.
 * :func:`validate` — averaged prediction versus the reference simulation on a grid.
 * :func:`analyze`, :func:`apply_overrides` — the pure entry point of ``crystalbox analyze``.
 
-The derivation is in ``docs/averaging.md``.
+* :func:`continue_law`, :func:`run_continuation` — pseudo-arclength continuation with
+  located folds, Hopf and branch points (:class:`ContinuationResult`); :func:`curves_of`
+  and :func:`contour_data` — the two-parameter plane; :func:`continue_law_with_auto` —
+  the same with AUTO-07p.
+* :func:`floquet` — multipliers of the full system's periodic orbit by shooting;
+  :func:`confirm_critical_values` — simulations just below and above critical values.
+* :func:`study_law`, :func:`write_report`, :func:`analyze_publication`, :func:`serve` —
+  the analysis service.
+
+The derivation is in ``docs/averaging.md``, the methods in ``docs/continuation.md``.
 """
 
 from .analyze import Analysis, analyze
+from .auto07p import Auto07pError, AutoSettings, auto07p_available, continue_law_with_auto, continue_with_auto
 from .averaging import AveragedSystem, AveragingMethod, average, forcing_terms, reduced_trajectory_start
+from .branches import Branch, ContinuationResult, Curve, EndReason, PointKind, SpecialPoint
+from .confirmation import Confirmation, ConfirmationSettings, CriticalValue, Observable, confirm_critical_values
+from .continuation import ContinuationProblem, ContinuationSettings, PseudoArclength, continue_law, iterate_continuation
+from .continuation import continuation as run_continuation
 from .equilibria import (
     Equilibrium,
     EquilibriumSearch,
@@ -28,15 +44,29 @@ from .equilibria import (
     find_equilibria,
     is_synchronised,
 )
+from .floquet import FloquetResult, FloquetSettings, FloquetStatus, floquet
 from .numeric import evaluate_expressions
 from .overrides import apply_overrides, override_names
+from .parameters import ContinuationParameter, apply_parameter, continuation_parameter, parameter_names
+from .report import FrontReport, analysis_record, write_report
+from .service import FrontAnalysis, ServiceSettings, analyze_publication, serve
+from .study import LawStudy, StudySettings, study_law
 from .symbolic import LawKind, LinearCoefficients, PreparedLaw, fold_constants, prepare_law
+from .tongue import ArnoldTongue, arnold_tongue
+from .two_parameter import ContourData, contour_data, curves_of
 from .validation import PointComparison, ValidationReport, ValidationSettings, compare_point, validate
 
 __all__ = [
-    "Analysis", "AveragedSystem", "AveragingMethod", "Equilibrium", "EquilibriumSearch", "EquilibriumSettings",
-    "LawKind", "LinearCoefficients", "NewtonStatus", "PointComparison", "PreparedLaw", "Stability",
-    "ValidationReport", "ValidationSettings", "analyze", "apply_overrides", "average", "compare_point",
-    "evaluate_expressions", "find_equilibria", "fold_constants", "forcing_terms", "is_synchronised",
-    "override_names", "prepare_law", "reduced_trajectory_start", "validate",
+    "Analysis", "ArnoldTongue", "Auto07pError", "AutoSettings", "AveragedSystem", "AveragingMethod", "Branch",
+    "Confirmation", "ConfirmationSettings", "ContinuationParameter", "ContinuationProblem", "ContinuationResult",
+    "ContinuationSettings", "ContourData", "CriticalValue", "Curve", "EndReason", "Equilibrium", "EquilibriumSearch",
+    "EquilibriumSettings", "FloquetResult", "FloquetSettings", "FloquetStatus", "FrontAnalysis", "FrontReport",
+    "LawKind", "LawStudy", "LinearCoefficients", "NewtonStatus", "Observable", "PointComparison", "PointKind",
+    "PreparedLaw", "PseudoArclength", "ServiceSettings", "SpecialPoint", "Stability", "StudySettings",
+    "ValidationReport", "ValidationSettings", "analysis_record", "analyze", "analyze_publication", "apply_overrides",
+    "apply_parameter", "arnold_tongue", "auto07p_available", "average", "compare_point", "confirm_critical_values",
+    "continuation_parameter", "continue_law", "continue_law_with_auto", "continue_with_auto", "contour_data",
+    "curves_of", "evaluate_expressions", "find_equilibria", "floquet", "fold_constants", "forcing_terms",
+    "is_synchronised", "iterate_continuation", "override_names", "parameter_names", "prepare_law",
+    "reduced_trajectory_start", "run_continuation", "serve", "study_law", "validate", "write_report",
 ]

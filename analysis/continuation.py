@@ -36,6 +36,7 @@ import logging
 import math
 from collections.abc import Callable, Generator, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from types import MappingProxyType
 
 import numpy as np
 import sympy
@@ -160,7 +161,7 @@ class ContinuationProblem:
         unknown = sorted((set(self.parameter.symbols) | set(self.fixed)) - known)
         if unknown:
             raise ValueError(f"the system has no parameter(s) {', '.join(unknown)}; it has {', '.join(known)}")
-        object.__setattr__(self, "fixed", dict(self.fixed))
+        object.__setattr__(self, "fixed", MappingProxyType(dict(self.fixed)))
         # dF/dp = sum over moved system parameters of direction * dF/d(symbol), exact.
         direction = [(symbol(name), coefficient) for name, coefficient in self.parameter.direction]
         derivative = [

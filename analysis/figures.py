@@ -1,8 +1,8 @@
 """Figures of the analysis report, drawn like the paper's: PNG files with labelled axes.
 
-Every function takes computed results and a path, draws with matplotlib's object API
-(``matplotlib.figure.Figure``, no pyplot state, no display needed) and returns the path
-written. Nothing here computes science.
+Every ``draw_*`` function takes computed results and returns a matplotlib
+``Figure`` (the object API: no pyplot state, no display needed); :func:`save` writes it
+as PNG. Nothing here computes science.
 """
 
 from __future__ import annotations
@@ -42,13 +42,12 @@ def _runs(mask: np.ndarray) -> list[slice]:
     return [slice(int(a), int(min(b, mask.size))) for a, b in zip(starts, stops)]
 
 
-def bifurcation_figure(
+def draw_bifurcation(
     results: Sequence[tuple[str, ContinuationResult]],
-    path: str | Path,
     *,
     title: str,
     states: Sequence[str] | None = None,
-) -> Path:
+) -> Figure:
     """One panel per state component against the continuation parameter.
 
     Stable parts of a branch are solid, unstable parts dashed; folds, Hopf and branch
@@ -95,18 +94,17 @@ def bifurcation_figure(
     axes[0].plot([], [], color="grey", linestyle="--", label="unstable")
     axes[0].legend(fontsize=7, loc="best")
     figure.suptitle(title, fontsize=10)
-    return _save(figure, path)
+    return figure
 
 
-def parameter_plane_figure(
+def draw_parameter_plane(
     curves: Sequence[Curve],
-    path: str | Path,
     *,
     title: str,
     grid: tuple[np.ndarray, np.ndarray] | None = None,
     contours: Mapping[str, np.ndarray] | None = None,
     axis_names: tuple[str, str] = ("c2", "k"),
-) -> Path:
+) -> Figure:
     """The two-parameter plane: fold and Hopf curves and contour lines of the stable state.
 
     ``grid`` is ``(first_values, second_values)`` of the contour data; each entry of
@@ -138,18 +136,17 @@ def parameter_plane_figure(
             unique = dict(zip(labels, handles))
             ax.legend(unique.values(), unique.keys(), fontsize=7)
     figure.suptitle(title, fontsize=10)
-    return _save(figure, path)
+    return figure
 
 
-def kuramoto_figure(
+def draw_kuramoto(
     t: np.ndarray,
     controlled: np.ndarray,
     uncontrolled: np.ndarray,
-    path: str | Path,
     *,
     title: str,
     window: tuple[float, float] | None = None,
-) -> Path:
+) -> Figure:
     """Kuramoto order parameter r(t), controlled (green) against uncontrolled (blue), as in the paper."""
     figure = Figure(figsize=(7.0, 3.2), layout="constrained")
     ax = figure.subplots()
@@ -163,10 +160,10 @@ def kuramoto_figure(
     ax.legend(fontsize=8, loc="lower right")
     ax.grid(alpha=0.3)
     ax.set_title(title, fontsize=9)
-    return _save(figure, path)
+    return figure
 
 
-def arnold_tongue_figure(tongue: ArnoldTongue, path: str | Path, *, title: str, threshold: float) -> Path:
+def draw_arnold_tongue(tongue: ArnoldTongue, *, title: str, threshold: float) -> Figure:
     """|ΔΩ| of the uncontrolled pair over (Δω, c) with the locked region and Adler's boundary."""
     figure = Figure(figsize=(5.6, 4.0), layout="constrained")
     ax = figure.subplots()
@@ -186,10 +183,11 @@ def arnold_tongue_figure(tongue: ArnoldTongue, path: str | Path, *, title: str, 
     ax.set_ylabel("coupling $c$")
     ax.legend(fontsize=7, loc="upper right", facecolor="grey", framealpha=0.6)
     ax.set_title(title, fontsize=9)
-    return _save(figure, path)
+    return figure
 
 
-def _save(figure: Figure, path: str | Path) -> Path:
+def save(figure: Figure, path: str | Path) -> Path:
+    """Write a figure as PNG (directories created) and return the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=_DPI)

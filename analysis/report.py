@@ -20,7 +20,7 @@ import numpy as np
 from crystalbox import Problem, law_to_wire, to_infix
 
 from .branches import ContinuationResult
-from .figures import arnold_tongue_figure, bifurcation_figure, kuramoto_figure, parameter_plane_figure
+from .figures import draw_arnold_tongue, draw_bifurcation, draw_kuramoto, draw_parameter_plane, save
 from .study import LawStudy, locked_at
 from .tongue import ArnoldTongue
 
@@ -43,6 +43,7 @@ def stable_intervals(result: ContinuationResult, samples: int = 2001) -> list[tu
     locked = np.array([locked_at(result, v) for v in grid])
     intervals = []
     start = None
+    previous = grid[0]
     for value, flag in zip(grid, locked):
         if flag and start is None:
             start = value
@@ -68,34 +69,30 @@ def _figures(study: LawStudy, directory: Path) -> dict[str, Path]:
     name = study.law_parameter or "k"
     if study.law_family or study.law_continuation is not None:
         family = [(f"c = {c:.4g}", r) for c, r in study.law_family] or [("nominal c", study.law_continuation)]
-        made["law_parameter"] = bifurcation_figure(
-            family, directory / f"{stem}-vs-{name}.png",
-            title=f"law {study.index}: stationary states of the averaged system against {name}",
-        )
+        made["law_parameter"] = save(draw_bifurcation(
+            family, title=f"law {study.index}: stationary states of the averaged system against {name}",
+        ), directory / f"{stem}-vs-{name}.png")
     if study.coupling_family or study.coupling_continuation is not None:
         family = [(f"{name} = {p:.4g}", r) for p, r in study.coupling_family] or [
             (f"{name} nominal", study.coupling_continuation)]
-        made["coupling"] = bifurcation_figure(
-            family, directory / f"{stem}-vs-c.png",
-            title=f"law {study.index}: stationary states of the averaged system against c",
-        )
+        made["coupling"] = save(draw_bifurcation(
+            family, title=f"law {study.index}: stationary states of the averaged system against c",
+        ), directory / f"{stem}-vs-c.png")
     if study.curves or study.contours is not None:
         grid = contours = None
         if study.contours is not None:
             data = study.contours  # rows: c, columns: the law parameter
             grid = (data.rows, data.columns)
             contours = {name: data.component(name).T for name in data.state_names}
-        made["plane"] = parameter_plane_figure(
-            study.curves, directory / f"{stem}-plane.png",
-            title=f"law {study.index}: the (c, {name}) plane", grid=grid, contours=contours,
+        made["plane"] = save(draw_parameter_plane(
+            study.curves, title=f"law {study.index}: the (c, {name}) plane", grid=grid, contours=contours,
             axis_names=("c", name),
-        )
+        ), directory / f"{stem}-plane.png")
     if study.kuramoto is not None:
         trace = study.kuramoto
-        made["kuramoto"] = kuramoto_figure(
-            trace.t, trace.controlled, trace.uncontrolled, directory / f"{stem}-kuramoto.png",
-            title=f"law {study.index}: {study.infix}",
-        )
+        made["kuramoto"] = save(draw_kuramoto(
+            trace.t, trace.controlled, trace.uncontrolled, title=f"law {study.index}: {study.infix}",
+        ), directory / f"{stem}-kuramoto.png")
     return made
 
 
@@ -243,8 +240,8 @@ def write_report(
         lines.append(f"| {study.index} | `{study.infix}` | {values} | {verdict} |")
     lines += ["", "(✓ confirmed, ✗ not confirmed by direct simulation)", ""]
     if tongue is not None:
-        path = arnold_tongue_figure(tongue, directory / "arnold-tongue.png",
-                                    title="uncontrolled system: observed |ΔΩ|", threshold=TONGUE_THRESHOLD)
+        path = save(draw_arnold_tongue(tongue, title="uncontrolled system: observed |ΔΩ|",
+                                       threshold=TONGUE_THRESHOLD), directory / "arnold-tongue.png")
         written.append(path)
         lines += ["## The uncontrolled system", "",
                   f"![Arnold tongue]({path.name})", "",

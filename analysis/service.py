@@ -57,8 +57,8 @@ class ServiceSettings:
     """
 
     study: StudySettings = StudySettings()
-    tongue_detunings: int = 25
-    tongue_couplings: int = 11
+    tongue_detunings: int = 17
+    tongue_couplings: int = 9
     max_laws: int = 0
 
     def __post_init__(self) -> None:

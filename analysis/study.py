@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from crystalbox import ControlLaw, CrystalboxError, Problem, to_infix
+from crystalbox import ConfigError, ControlLaw, CrystalboxError, Problem, to_infix
 from crystalbox.evaluation import UNCONTROLLED
 from crystalbox.frequency import kuramoto_order_parameter
 from crystalbox.simulation import Trajectory
@@ -102,9 +102,9 @@ class StudySettings:
     zoom_margin: float = 1.5
     coupling_span: float = 5.0
     coupling_floor: float = 0.1
-    family_couplings: tuple[float, ...] = (0.0, 0.5, 1.0, 2.0)
-    family_fractions: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)
-    grid: int = 21
+    family_couplings: tuple[float, ...] = (0.0, 1.0, 2.0)
+    family_fractions: tuple[float, ...] = (0.5, 1.0, 1.5)
+    grid: int = 11
     two_parameter: bool = True
     confirmation: ConfirmationSettings | None = ConfirmationSettings()
     floquet: FloquetSettings | None = FloquetSettings()
@@ -349,13 +349,12 @@ def study_law(
         return replace(result, notes=tuple(notes), seconds=time.perf_counter() - started)
 
     names = (parameter, COUPLING) if problem.network.size >= 2 else (parameter,)
-    prepared = stage("continuation set-up", lambda: continuation_parameters(problem, law, names))
+    prepared = stage("continuation set-up", lambda: _set_up(problem, law, names, notes))
     if prepared is None:
         return replace(result, notes=tuple(notes), seconds=time.perf_counter() - started)
-    system, continued = prepared
-    law_parameter = continued[0]
-    coupling = continued[1] if len(continued) > 1 else None
-    law_bounds = _interval(law_parameter.value, settings.law_parameter_span, settings.law_parameter_floor)
+    system, law_parameter, coupling = prepared
+    law_bounds = (_interval(law_parameter.value, settings.law_parameter_span, settings.law_parameter_floor)
+                  if law_parameter is not None else (0.0, 1.0))
     c0 = coupling.value if coupling is not None else 0.0
     coupling_bounds = (0.0, max(settings.coupling_span * c0, settings.coupling_floor))
 
@@ -365,7 +364,9 @@ def study_law(
             settings.continuation,
         )
 
-    law_result = stage(f"continuation in {parameter} over {law_bounds}", lambda: run(law_parameter, law_bounds))
+    law_result = None
+    if law_parameter is not None:
+        law_result = stage(f"continuation in {parameter} over {law_bounds}", lambda: run(law_parameter, law_bounds))
     # The families and the plane zoom in on where the special points are (the nominal
     # value found by the GP may lie far beyond them, as k = 1 does for the paper's law).
     zoom = law_bounds
@@ -387,7 +388,7 @@ def study_law(
 
     law_family: list[tuple[float, ContinuationResult]] = []
     coupling_family: list[tuple[float, ContinuationResult]] = []
-    if coupling is not None:
+    if coupling is not None and law_parameter is not None:
         coupling_symbol = coupling.symbols[0]
         for fraction in settings.family_couplings:
             c_value = fraction * c0 if c0 else fraction * settings.coupling_floor / 2
@@ -454,6 +455,23 @@ def study_law(
         notes=tuple(notes),
         seconds=time.perf_counter() - started,
     )
+
+
+def _set_up(problem: Problem, law: ControlLaw, names: tuple[str, ...], notes: list[str]):
+    """The averaged system with the law parameter and the coupling, either of which may be absent.
+
+    A law parameter the averaged equations do not depend on (a constant law averages
+    out at first order) is noted and left out; the coupling is still continued.
+    """
+    try:
+        system, continued = continuation_parameters(problem, law, names)
+        return system, continued[0], (continued[1] if len(continued) > 1 else None)
+    except ConfigError as error:
+        if len(names) < 2:
+            raise
+        notes.append(f"no continuation in {names[0]}: {error}")
+        system, (coupling,) = continuation_parameters(problem, law, names[1:])
+        return system, None, coupling
 
 
 def _confirm(problem: Problem, law: ControlLaw, critical: Sequence[CriticalPoint], evaluate: Evaluator,

@@ -183,6 +183,15 @@ def _cost(value: float) -> str:
     return f"{value:.6g}"
 
 
+def _critical(record: Mapping[str, Any]) -> str:
+    """``k = 0.25: meaning`` of a critical value (written by the analysis service: read leniently)."""
+    try:
+        value = _cost(from_number(record.get("value", record.get("param")), "critical value"))
+    except ValueError:
+        value = "?"
+    return f"{record.get('parameter', record.get('kind', '?'))} = {value}: {record.get('meaning', '')}"
+
+
 def format_replay(log: RunLog, generation: int | None = None) -> str:
     """A plain-text summary: one row per generation and the final front, or one generation's front.
 
@@ -226,8 +235,7 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
         lines.append(f"analysis ({log.analysis_path}): {len(log.analysis)} law(s)")
         for record in log.analysis:
             simplified = (record.get("simplified") or {}).get("infix")
-            critical = "; ".join(f"{c['parameter']} = {_cost(from_number(c['value'], 'critical value'))}: "
-                                 f"{c['meaning']}" for c in record.get("critical_values") or ())
+            critical = "; ".join(_critical(c) for c in record.get("critical_values") or ())
             lines.append(f"  [{record['status']}] {record['law']['infix']}"
                          + (f" = {simplified}" if simplified else "") + (f"; {critical}" if critical else "")
                          + (f"; report {record['report']}" if record.get("report") else ""))

@@ -9,8 +9,9 @@ Configuration (measured on Zenoh 1.10; see ``docs/protocol.md``):
 
 - multicast scouting is off and ``scouting/delay`` is 0 in every session;
 - clients use ``connect/timeout_ms = -1`` so a client opened before its router waits
-  for it instead of failing at once (and logs every :data:`CONNECT_WARNING_PERIOD` s
-  while it waits: a router that refuses its credentials looks the same from here);
+  for it instead of failing at once, retrying every 0.25 s backing off to 2 s
+  (``connect/retry``), and logs every :data:`CONNECT_WARNING_PERIOD` s while it waits
+  (a router that refuses its credentials looks the same from here);
 - ``transport/link/rx/max_message_size`` is set explicitly: Zenoh drops a larger
   message *silently*, so callers treat a missing reply as a possible oversize drop;
 - workers set ``transport/link/tx/lease`` to a few seconds, so a frozen worker's
@@ -56,6 +57,7 @@ WORKER_LEASE_MS = 2500
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 BUS_CONFIG_ENV = "CRYSTALBOX_BUS_CONFIG"
 CONNECT_WARNING_PERIOD = 10.0
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}
 
 
 class BusConfigError(ConfigError):
@@ -465,6 +467,8 @@ def client_config(connect: str, *, lease_ms: int | None = None, max_message_size
     config = _base_config("client", max_message_size, settings)
     config.insert_json5("connect/endpoints", json.dumps([connect]))
     config.insert_json5("connect/timeout_ms", "-1")
+    # Retry every 0.25 s, backing off to 2 s: a worker joins soon after its router comes up.
+    config.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     config.insert_json5("listen/endpoints", "[]")
     if lease_ms is not None:
         config.insert_json5("transport/link/tx/lease", str(int(lease_ms)))

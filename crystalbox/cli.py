@@ -28,26 +28,36 @@ import functools
 import json
 import logging
 import math
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from analysis import analyze, validate
+from analysis import analyze, apply_overrides, validate
+from analysis.auto07p import auto07p_available, continue_law_with_auto
+from analysis.continuation import continue_law
+from analysis.report import analysis_record, write_report
+from analysis.service import REPORT_DIRECTORY, ServiceSettings, analyze_publication, report_directory
+from analysis.service import serve as serve_analysis
+from analysis.study import StudySettings, study_law
 from coordinator import Progress, RunLogError, format_replay, read_run_log, replay_json
+from coordinator.replay import front_publication, publish_replay
 from coordinator import run as run_search
-from workers.fast import FastEvaluator, warm_up
-from workers.service import fast_evaluator, run_workers
+from workers.fast import FastEvaluator, fast_trajectory, warm_up
+from workers.service import default_worker_id, fast_evaluator, run_workers
 
 from . import __version__
 from .bus import DEFAULT_ROUTER_ENDPOINT, Bus, run_router
 from .config import ProblemConfig, load_config
 from .dispatch import Dispatcher, DispatchSettings
-from .errors import CrystalboxError, ExpressionError
+from .errors import ConfigError, CrystalboxError, ExpressionError
 from .evaluation import Evaluation, evaluate, uncontrolled_amplitudes, with_measure
 from .expression import parse_infix
 from .frequency import FrequencyMeasure
 from .problem import CostKind, Problem
+from .processes import stop_processes
+from .runlog import ANALYSIS_LOG_NAME
 
 
 def _constant_assignment(text: str) -> tuple[str, float]:
@@ -106,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--measure", choices=[m.value for m in FrequencyMeasure], help="override measure.kind")
     rn.add_argument("--resume", metavar="RUN.mcap",
                     help="continue a killed run from its last complete generation (same config and overrides)")
+    rn.add_argument("--analyze", action="store_true",
+                    help="start the analysis service: when the run ends it analyses the final front and writes "
+                    "report.md with figures into DIR/analysis")
+    rn.add_argument("--analysis-laws", type=int, default=0, metavar="N",
+                    help="with --analyze: only the first N laws of the front")
     rn.set_defaults(handler=_run_command)
 
     rp = commands.add_parser(
@@ -116,6 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("run_log", metavar="RUN.mcap")
     rp.add_argument("--generation", type=int, metavar="G", help="show generation G's front")
     rp.add_argument("--json", action="store_true", help="print one JSON object")
+    rp.add_argument("--publish", action="store_true",
+                    help="re-publish the final front on the bus, as if the run had just ended "
+                    "(a running analysis service picks it up)")
+    rp.add_argument("--connect", default=DEFAULT_ROUTER_ENDPOINT, metavar="ENDPOINT",
+                    help=f"with --publish: the router (default {DEFAULT_ROUTER_ENDPOINT})")
+    _namespace_argument(rp)
     rp.set_defaults(handler=_replay_command)
 
     wo = commands.add_parser(
@@ -141,17 +162,52 @@ def build_parser() -> argparse.ArgumentParser:
 
     an = commands.add_parser(
         "analyze",
-        help="averaged equations, equilibria and stability of a law",
-        description="Fold and classify a control law, derive the averaged amplitude/phase equations of the "
-        "controlled network, find their equilibria and stability, and predict synchronisation.",
+        help="analyse a run's final front, or one law: averaging, continuation, bifurcations, report",
+        description="With RUN.mcap: study every law of the run's final front (simplification, averaged "
+        "equations, equilibria, continuation in the law's constant (or a gain) and in c, folds and Hopf "
+        "points, the (c, k) plane, direct-simulation checks, Floquet multipliers) and write report.md with "
+        "figures and analysis.mcap. With --law and --problem: the averaged equations, equilibria and "
+        "stability of one law; --continue NAME --range LOW:HIGH continues its equilibria; --report DIR "
+        "writes the full study of that law.",
     )
-    _law_arguments(an)
+    an.add_argument("run_log", nargs="?", metavar="RUN.mcap", help="a finished run's log")
+    an.add_argument("--law", help="formula, e.g. '-k*xdot0' (write --law=-k*xdot0)")
+    an.add_argument("--problem", help="problem configuration (TOML)")
+    _const_argument(an)
     an.add_argument(
         "--set", action="append", type=_constant_assignment, default=[], metavar="NAME=VALUE", dest="overrides",
         help="override a model parameter: c (the coupling), c1, c2, alpha, beta, omega<j>, alpha<j>, beta<j>",
     )
+    an.add_argument("--continue", dest="continue_in", metavar="NAME",
+                    help="continue the equilibria in NAME: a law constant (k), gamma (a gain on the law), c, c1, "
+                    "delta_omega")
+    an.add_argument("--range", type=_range, metavar="LOW:HIGH", help="interval of the continuation parameter")
+    an.add_argument("--engine", choices=["crystalbox", "auto07p"], default="crystalbox",
+                    help="continuation engine: ours (default) or AUTO-07p where installed")
+    an.add_argument("--report", metavar="DIR", help="write report.md and figures here "
+                    "(default for RUN.mcap: an 'analysis' directory beside it)")
+    an.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of the front")
+    an.add_argument("--quick", action="store_true",
+                    help="skip the families, the (c, k) plane, the Floquet shooting and the Arnold tongue")
+    an.add_argument("--connect", metavar="ENDPOINT",
+                    help="run the direct simulations on the workers of the router at ENDPOINT")
+    _namespace_argument(an)
     an.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
     an.set_defaults(handler=_analyze_command)
+
+    sv = commands.add_parser(
+        "analysis-service", help="analyse the final fronts published on the bus",
+        description="Serve crystalbox/front: every front a run (or `replay --publish`) publishes is analysed "
+        "as `crystalbox analyze RUN.mcap` would, the report written beside the run's log.",
+    )
+    sv.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
+    sv.add_argument("--out", metavar="DIR", default="analysis",
+                    help="report directory for fronts that do not name their run log")
+    sv.add_argument("--once", action="store_true", help="exit after the first front")
+    sv.add_argument("--quick", action="store_true", help="as for analyze")
+    sv.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of a front")
+    _namespace_argument(sv)
+    sv.set_defaults(handler=_analysis_service_command)
 
     va = commands.add_parser(
         "validate",
@@ -213,10 +269,133 @@ def _law_and_problem(args: argparse.Namespace):
     return config.problem, law
 
 
+def _range(text: str) -> tuple[float, float]:
+    low, sep, high = text.partition(":")
+    try:
+        bounds = (float(low), float(high))
+    except ValueError:
+        bounds = None
+    if not sep or bounds is None or not all(math.isfinite(b) for b in bounds) or not bounds[0] < bounds[1]:
+        raise argparse.ArgumentTypeError(f"expected LOW:HIGH with finite LOW < HIGH, got {text!r}")
+    return bounds
+
+
+def _pair_evaluator(connect: str | None, namespace: str):
+    """``evaluate(pairs)`` for the analysis: the compiled kernel here, or the workers at ``connect``.
+
+    Pairs are grouped by problem (one kernel set-up or one dispatcher per problem) and the
+    results returned in the order given.
+    """
+    def evaluate_pairs(pairs):
+        groups: dict[Problem, list[int]] = {}
+        for i, (problem, _) in enumerate(pairs):
+            groups.setdefault(problem, []).append(i)
+        results: list[Evaluation | None] = [None] * len(pairs)
+        for problem, indices in groups.items():
+            laws = [pairs[i][1] for i in indices]
+            if connect:
+                with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace) as dispatcher:
+                    evaluations = dispatcher.evaluate(laws)
+            else:
+                evaluations = FastEvaluator(problem).evaluate_many(laws)
+            for i, evaluation in zip(indices, evaluations, strict=True):
+                results[i] = evaluation
+        return results
+    return evaluate_pairs
+
+
+def _trajectory(problem: Problem, law):
+    return FastEvaluator(problem, flag_quenching=False).trajectory(law)
+
+
+def _say(message: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+def _service_settings(args: argparse.Namespace) -> ServiceSettings:
+    if not args.quick:
+        return ServiceSettings(max_laws=args.laws)
+    study = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None)
+    return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, max_laws=args.laws)
+
+
 def _analyze_command(args: argparse.Namespace) -> int:
+    if args.run_log:
+        if args.law or args.problem or args.continue_in:
+            raise ConfigError("analyze RUN.mcap takes no --law, --problem or --continue (those analyse one law)")
+        publication = front_publication(read_run_log(args.run_log))
+        directory = Path(args.report) if args.report else Path(args.run_log).parent / REPORT_DIRECTORY
+        warm_up()
+        result = analyze_publication(publication, directory, settings=_service_settings(args),
+                                     evaluate=_pair_evaluator(args.connect, args.namespace), trajectory=_trajectory,
+                                     progress=_say, log_path=directory.parent / ANALYSIS_LOG_NAME)
+        if args.json:
+            print(json.dumps({"report": str(result.report.path), "log": str(result.log),
+                              "laws": [analysis_record(s, run_id=result.run_id, source="cli", report=result.report.path)
+                                       for s in result.studies]}, indent=1))
+        else:
+            print(f"{len(result.studies)} law(s) analysed in {result.seconds:.1f} s; report {result.report.path}, "
+                  f"log {result.log}")
+        return 0
+    if not (args.law and args.problem):
+        raise ConfigError("analyze needs RUN.mcap, or --law and --problem")
     problem, law = _law_and_problem(args)
+    if args.continue_in:
+        if args.range is None:
+            raise ConfigError("--continue needs --range LOW:HIGH")
+        problem = apply_overrides(problem, dict(args.overrides))
+        if args.engine == "auto07p":
+            available, reason = auto07p_available()
+            if not available:
+                raise ConfigError(f"--engine auto07p: {reason}")
+            result = continue_law_with_auto(problem, law, args.continue_in, args.range)
+        else:
+            result = continue_law(problem, law, args.continue_in, args.range)
+        print(json.dumps(result.to_json(), indent=1) if args.json else _format_continuation(result))
+        return 0
+    if args.report:
+        problem = apply_overrides(problem, dict(args.overrides))
+        warm_up()
+        settings = _service_settings(args)
+        study = study_law(problem, law, settings.study, evaluate=_pair_evaluator(args.connect, args.namespace),
+                          trajectory=_trajectory, progress=_say)
+        report = write_report(args.report, problem, [study], title=f"Analysis of {args.law} on {problem.name}")
+        print(json.dumps(analysis_record(study, run_id="", source="cli", report=report.path), indent=1)
+              if args.json else f"report written to {report.path}")
+        return 0
     result = analyze(problem, law, dict(args.overrides))
     print(json.dumps(result.to_json(), indent=1) if args.json else result.format_text())
+    return 0
+
+
+def _format_continuation(result) -> str:
+    lines = [f"continuation in {result.parameter} over [{result.bounds[0]:g}, {result.bounds[1]:g}] "
+             f"({result.engine}): {len(result.branches)} branch(es)"]
+    for i, branch in enumerate(result.branches):
+        lines.append(f"  branch {i}: {len(branch)} points, {result.parameter} from {branch.values[0]:.6g} to "
+                     f"{branch.values[-1]:.6g}, ends: {', '.join(str(e) for e in branch.ends)}")
+    lines.append("special points:")
+    for point in result.special_points:
+        lines.append(f"  {point.kind:<8} {result.parameter} = {point.value:.10g}"
+                     f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+    return "\n".join(lines)
+
+
+def _analysis_service_command(args: argparse.Namespace) -> int:
+    warm_up()
+    settings = _service_settings(args)
+
+    def handle(publication) -> None:
+        directory = report_directory(publication, Path(args.out))
+        try:
+            analyze_publication(publication, directory, settings=settings, evaluate=_pair_evaluator(None, ""),
+                                trajectory=_trajectory, progress=_say)
+        except CrystalboxError as error:  # a bad front must not end the service
+            _say(f"front of run {publication.run_id} not analysed: {error}")
+
+    with Bus.client(args.connect) as bus:
+        serve_analysis(bus, handle, receiver=f"analysis-{default_worker_id()}",
+                       namespace=args.namespace, once=args.once)
     return 0
 
 
@@ -344,24 +523,68 @@ def _run_command(args: argparse.Namespace) -> int:
     if args.measure:
         config = dataclasses.replace(config, problem=with_measure(config.problem, FrequencyMeasure(args.measure)))
     out = args.out or Path("runs") / f"{config.problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    result = run_search(
-        config, out_dir=out, workers=args.workers, population=args.population, generations=args.generations,
-        seed=args.seed, listen=args.listen, no_workers=args.no_workers, progress=_show_progress,
-        local_evaluator=fast_evaluator, resume=args.resume,
-        config_toml=Path(args.config).read_text(encoding="utf-8"),
-    )
+    service = None
+    if args.analyze:
+        if args.workers == 0:
+            raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
+        service = _start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws)
+    try:
+        result = run_search(
+            config, out_dir=out, workers=args.workers, population=args.population, generations=args.generations,
+            seed=args.seed, listen=args.listen, no_workers=args.no_workers, progress=_show_progress,
+            local_evaluator=fast_evaluator, resume=args.resume,
+            config_toml=Path(args.config).read_text(encoding="utf-8"), trajectory_function=fast_trajectory,
+        )
+    except BaseException:
+        if service is not None:
+            stop_processes([service], 10.0)
+        raise
     print(file=sys.stderr)
     print(result.front_table.read_text(), end="")
     print(
         f"{len(result.generations)} generation(s), {result.evaluations} evaluations, {result.cache_hits} cache hits, "
         f"{result.seconds:.1f} s{' (stopped early: target reached)' if result.stopped_early else ''}; "
-        f"front written to {result.front_json}, log to {result.front_json.with_name('run.mcap')}"
+        f"front written to {result.front_json}, log to {result.run_log}"
     )
+    if service is not None:
+        _finish_analysis(service, result, args.analysis_laws)
     return 0
+
+
+def _start_analysis_service(listen: str, laws: int) -> subprocess.Popen:
+    """The analysis service as a child process, connecting to the run's embedded router."""
+    endpoint = listen.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+    command = [sys.executable, "-m", "crystalbox.cli", "analysis-service", "--connect", endpoint, "--once",
+               "--laws", str(laws)]
+    return subprocess.Popen(command)
+
+
+def _finish_analysis(service: subprocess.Popen, result, laws: int) -> None:
+    """Wait for the service to analyse the published front; if nobody took it, analyse the log here."""
+    if result.receipts:
+        _say(f"the analysis service is analysing the front ({len(result.front)} laws)")
+        try:
+            status = service.wait()
+        except KeyboardInterrupt:
+            stop_processes([service], 10.0)
+            raise
+        if status != 0:
+            raise CrystalboxError(f"the analysis service ended with exit status {status}")
+        return
+    stop_processes([service], 10.0)
+    _say("the analysis service did not take the front in time: analysing the run log here")
+    args = argparse.Namespace(run_log=str(result.run_log), law=None, problem=None, continue_in=None, report=None,
+                              quick=False, laws=laws, connect=None, namespace="", json=False)
+    _analyze_command(args)
 
 
 def _replay_command(args: argparse.Namespace) -> int:
     log = read_run_log(args.run_log)
+    if args.publish:
+        receipts = publish_replay(log, args.connect, namespace=args.namespace)
+        taken = ", ".join(r.receiver for r in receipts) or "no receiver answered"
+        print(f"final front of run {log.run_id} published on {args.connect}: {taken}")
+        return 0
     if args.json:
         print(json.dumps(replay_json(log), indent=1))
         return 0

@@ -315,6 +315,17 @@ def encode(record: Mapping[str, Any], encoding: Encoding = Encoding.JSON) -> byt
     return json.dumps(record, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode("utf-8")
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by :func:`number`'s string and tuples as lists."""
+    if isinstance(value, float):
+        return number(value)
+    if isinstance(value, Mapping):
+        return {key: json_safe(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(item) for item in value]
+    return value
+
+
 def decode(data: bytes, encoding: Encoding, where: str) -> Any:
     """The inverse of :func:`encode`; containers bounded by the payload size, no msgpack extensions.
 
@@ -474,13 +485,16 @@ class AnalysisLogWriter(LogWriter):
               publish_time: int | None = None) -> None:
         """One /analysis record (checked for the required keys), then a flush.
 
+        Non-finite floats anywhere in the record are written as ``"nan"``, ``"inf"``,
+        ``"-inf"`` (:func:`number`; JSON has none), tuples as arrays.
+
         Raises
         ------
         RunLogError
             If the record lacks a required key.
         """
         check_record(topic, dict(record))
-        super().write(topic, record, log_time=log_time, publish_time=publish_time)
+        super().write(topic, json_safe(record), log_time=log_time, publish_time=publish_time)
         self.flush()
 
 
@@ -629,6 +643,6 @@ def read_analysis_log(path: str | Path) -> tuple[Mapping[str, Any], ...]:
 __all__ = [
     "ANALYSIS_LOG_NAME", "ANALYSIS_TOPICS", "AnalysisLogWriter", "CHANNELS", "CHUNK_SIZE", "ChannelSpec", "Encoding",
     "LOG_FORMAT_VERSION", "LogContents", "LogKind", "LogWriter", "LoggedMessage", "NUMBER", "NUMBERS", "PROFILE",
-    "RUN_TOPICS", "RunLogError", "TREE", "analysis_log_path", "check_record", "decode", "encode", "from_number",
+    "RUN_TOPICS", "RunLogError", "TREE", "analysis_log_path", "check_record", "decode", "encode", "from_number", "json_safe",
     "number", "open_log", "read_analysis_log", "read_log", "schemas",
 ]

@@ -201,6 +201,9 @@ run_pid=$!
 pids+=("$run_pid")
 wait_for 60 "the secure router" grep -q "router listening on $endpoint (mutual TLS, user/password, access control" \
     "$work/secure.err"
+# Clients retry at least every 2 s (crystalbox.bus.CONNECT_RETRY): give the refused ones
+# a few attempts against the live router before the credentialed worker can end the run.
+sleep 4
 good=$(start_worker "$ns_w1" "$work/secure-good.log" "$endpoint" CRYSTALBOX_BUS_CONFIG="$work/worker.toml")
 pids+=("$good")
 log "secure bus: coordinator $run_pid, worker $good (W1); refused candidates $r1 (no password), $r2 (other CA)"
@@ -210,9 +213,10 @@ for rogue in "$r1" "$r2"; do
     if grep -q "worker .*-$rogue-[0-9a-f]* joined" "$work/secure.err"; then
         fail "worker $rogue joined without valid credentials"
     fi
-    kill -0 "$rogue" 2>/dev/null || fail "worker $rogue exited instead of waiting: $(tail -3 "$work/secure-"*.log)"
+    kill -0 "$rogue" 2>/dev/null || fail "worker $rogue exited instead of waiting: $(tail -n 3 "$work/secure-"*.log)"
 done
 wait "$ref_secure_pid" || fail "the in-process reference run failed: $(tail -5 "$work/ref-secure.out")"
 cmp "$work/secure/front.json" "$work/ref-secure/front.json" || fail "secure front.json differs from the in-process run's"
+grep -q "still connecting" "$work/secure-good.log" && fail "the credentialed worker had to wait for admission"
 log "PASS secure bus: no-password and other-CA workers refused; front.json identical to --workers 0"
 log "PASS (${SECONDS} s)"

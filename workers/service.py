@@ -93,7 +93,24 @@ def noop_evaluator(problem: Problem) -> Evaluator:
     return evaluate
 
 
-EVALUATORS: dict[str, Callable[[Problem], Evaluator]] = {"fast": fast_evaluator, "noop": noop_evaluator}
+SLEEP_PER_LAW = 0.05
+
+
+def sleep_evaluator(problem: Problem) -> Evaluator:
+    """As :func:`noop_evaluator`, after sleeping :data:`SLEEP_PER_LAW` s per law: a synthetic
+    50 ms evaluation that takes no CPU, for benchmarks of many workers on few cores."""
+    score = noop_evaluator(problem)
+
+    def evaluate(laws: Sequence) -> list[Evaluation]:
+        time.sleep(SLEEP_PER_LAW * len(laws))
+        return score(laws)
+
+    return evaluate
+
+
+EVALUATORS: dict[str, Callable[[Problem], Evaluator]] = {
+    "fast": fast_evaluator, "noop": noop_evaluator, "sleep": sleep_evaluator,
+}
 
 
 class ProblemCache:

@@ -127,8 +127,10 @@ def test_phases_are_continuous_along_every_branch(uncoupled):
         assert np.max(np.abs(np.diff(branch.states[:, 2]))) < 0.5
 
 
-def test_parameter_derivative_is_analytic(desync_problem, rng):
-    system, parameter = continuation_parameter(desync_problem, law(desync_problem, "-k*xdot0", k=0.03), "delta_omega")
+@pytest.mark.parametrize(("formula", "name"), [("-k*xdot0", "delta_omega"), ("-k*sin(xdot0)", "k")])
+def test_parameter_derivative_is_analytic(desync_problem, rng, formula, name):
+    # The second case is averaged numerically (trapezoid rule over the fast phase).
+    system, parameter = continuation_parameter(desync_problem, law(desync_problem, formula, k=0.03), name)
     problem = ContinuationProblem(system=system, parameter=parameter, bounds=(0.0, 0.05))
     for _ in range(5):
         state = np.array([rng.uniform(0.5, 2), rng.uniform(0.5, 2), rng.uniform(-3, 3)])
@@ -217,3 +219,14 @@ def test_json_contract(desync_problem):
         assert isinstance(point["located"], bool) and len(point["state"]) == 3 and point["meaning"]
     values = [p["param"] for p in data["special_points"]]
     assert values == sorted(values)
+
+
+def test_step_budget_ends_a_branch_with_max_steps(desync_problem):
+    system = average(desync_problem, law(desync_problem, "-k*xdot0", k=0.0))
+    problem = ContinuationProblem.of(system, "k", (0.0, 0.2))
+    settings = ContinuationSettings(max_steps=3, start_values=1)
+    result = continuation(problem, settings, starts=start_points(problem, settings)[:1])
+    (branch,) = result.branches
+    assert EndReason.MAX_STEPS in branch.ends and len(branch) <= 2 * 3 + 1
+    ends = [p for p in branch.special_points if p.end_reason is EndReason.MAX_STEPS]
+    assert ends and not ends[0].located and "increase max_steps" in ends[0].meaning

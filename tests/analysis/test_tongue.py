@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 import pytest
 
-from analysis.figures import arnold_tongue_figure
+from analysis.figures import draw_arnold_tongue, save
 from analysis.tongue import arnold_tongue
 from crystalbox import ControlLaw, Evaluation, Problem
 from workers.fast import FastEvaluator
@@ -36,7 +36,11 @@ def test_tongue_matches_adler_outside_a_margin(sync_problem, tmp_path):
             assert measured == pytest.approx(expected, abs=2.5e-3), (c, d)
     assert checked >= 15
     assert tongue.locked(1e-3)[1, 3] and not tongue.locked(1e-3)[0, 0]
-    path = arnold_tongue_figure(tongue, tmp_path / "tongue.png", title="uncontrolled", threshold=1e-3)
+    figure = draw_arnold_tongue(tongue, title="uncontrolled", threshold=1e-3)
+    (ax, _colourbar) = figure.axes
+    assert "detuning" in ax.get_xlabel() and "coupling" in ax.get_ylabel()
+    assert "Adler" in " ".join(t.get_text() for t in ax.get_legend().get_texts())
+    path = save(figure, tmp_path / "tongue.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -313,3 +313,30 @@ def test_acl_only_coordinators_query_evaluation_keys(kind: str, certs: Path, tmp
             assert embedded.wait_for(lambda live: "w-acl" in live, JOIN_TIMEOUT)
             assert {o.worker for o in embedded.evaluate_outcomes(laws[:10], timeout=BATCH_TIMEOUT)} == {"w-acl"}
     assert "refusing" not in group.log("w-acl")
+
+
+def test_zenoh_accepts_every_key_of_a_full_configuration(certs: Path, users_file: Path) -> None:
+    # Zenoh 1.10 rejects unknown keys and fields on insert (``unknown field``), so building
+    # these configurations checks every key against the installed schema; reading back
+    # checks that the values landed where Zenoh looks for them.
+    from crystalbox.bus import client_config, router_config
+
+    settings = load_bus_settings(write_settings(certs / "full.toml", tls={
+        "ca": "ca/ca.pem", "certificate": "ca/router.pem", "private_key": "ca/router.key"},
+        auth={"user": "coordinator", "password": "pw", "users_file": str(users_file)},
+        access_control={"coordinator_cert_common_names": ["crystalbox-coordinator"],
+                        "worker_usernames": ["worker"]}))
+    router = router_config(["tls/127.0.0.1:7447", "tls/10.77.0.1:7447"], settings=settings)
+    assert json.loads(router.get_json("listen/endpoints")) == ["tls/127.0.0.1:7447", "tls/10.77.0.1:7447"]
+    tls = json.loads(router.get_json("transport/link/tls"))
+    assert tls["enable_mtls"] is True and tls["root_ca_certificate"] == str(certs / "ca/ca.pem")
+    assert json.loads(router.get_json("transport/auth/usrpwd/dictionary_file")) == str(users_file)
+    acl = json.loads(router.get_json("access_control"))
+    assert acl["enabled"] is True and acl["default_permission"] == "deny"
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["crystalbox-coordinators"]["cert_common_names"] == ["crystalbox-coordinator"]
+    assert subjects["crystalbox-workers"]["usernames"] == ["worker"]
+    client = client_config("tls/127.0.0.1:7447", lease_ms=2500, settings=settings)
+    assert json.loads(client.get_json("transport/auth/usrpwd/user")) == "coordinator"
+    assert json.loads(client.get_json("transport/link/tx/lease")) == 2500
+    assert json.loads(client.get_json("connect/timeout_ms")) == -1

@@ -24,7 +24,14 @@ from coordinator.runlog import SCHEMAS, subsample_indices
 from crystalbox import cli
 from crystalbox.config import search_problem
 from crystalbox.frequency import kuramoto_order_parameter
-from crystalbox.runlog import AnalysisLogWriter, LogKind, analysis_log_path, read_analysis_log, read_log
+from crystalbox.runlog import (
+    AnalysisLogWriter,
+    LogKind,
+    analysis_log_path,
+    json_safe,
+    read_analysis_log,
+    read_log,
+)
 from workers.fast import fast_trajectory
 from workers.service import fast_evaluator
 
@@ -155,7 +162,8 @@ def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tm
                 "simplified": {"infix": member["law"], "latex": "u", "tree": None},
                 "averaged_equations": {"variables": ["R0", "R1", "psi1"],
                                        "equations": [{"lhs": "\\dot R_0", "rhs": "\\frac{R_0}{2}"}]},
-                "equilibria": [{"state": [1.0, 1.2, 0.3], "stable": True, "eigenvalues": [[-0.1, 0.0]]}],
+                "equilibria": [{"state": [1.0, 1.2, 0.3], "stable": True, "eigenvalues": [[-0.1, 0.0]]},
+                               {"state": (0.0, 0.0, float("nan")), "stable": None, "kind": "trivial"}],
                 "continuation": [continuation],
                 "critical_values": [{"parameter": "k", "value": 0.25, "meaning": "fold: locking lost"}],
                 "floquet": {"verdict": "stable", "multipliers": [[0.5, 0.0]], "message": None},
@@ -166,7 +174,10 @@ def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tm
         with pytest.raises(RunLogError, match="lacks law"):
             writer.write("/analysis", {"run_id": log.run_id, "status": "ok"})
     assert analysis_log_path(run_log) == tmp_path / "analysis.mcap"
-    assert [dict(r) for r in read_analysis_log(tmp_path / "analysis.mcap")] == records
+    stored = [dict(r) for r in read_analysis_log(tmp_path / "analysis.mcap")]
+    assert stored[0]["equilibria"][1]["state"] == [0.0, 0.0, "nan"]  # JSON has no NaN: the log's convention
+    records = json_safe(records)
+    assert stored == records
     assert read_analysis_log(tmp_path / "analysis.mcap")[0]["continuation"][0]["special_points"][0]["kind"] == "fold"
     contents = read_log(tmp_path / "analysis.mcap")
     assert contents.kind is LogKind.ANALYSIS and contents.metadata["crystalbox.analysis"]["run_id"] == log.run_id

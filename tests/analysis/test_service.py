@@ -1,0 +1,114 @@
+"""The analysis service: a finished run's log analysed offline (``crystalbox analyze RUN.mcap``)
+and online (a real router and a real service process receiving the front from ``replay --publish``)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import matplotlib.image
+import pytest
+
+from coordinator import read_run_log, run
+from crystalbox import load_config
+from crystalbox.bus import free_tcp_endpoint
+from crystalbox.cli import main
+from crystalbox.runlog import LogKind, read_log
+from workers.fast import fast_trajectory
+from workers.service import fast_evaluator
+
+ROOT = Path(__file__).resolve().parents[2]
+READY_TIMEOUT = 60.0
+ANALYSIS_TIMEOUT = 240.0
+
+
+@pytest.fixture(scope="module")
+def finished_run(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    config = load_config(ROOT / "examples" / "desync.toml")
+    run(config, out_dir=out, workers=0, population=12, generations=1, seed=7, local_evaluator=fast_evaluator,
+        trajectory_function=fast_trajectory)
+    return out
+
+
+def _copy(run_dir: Path, tmp_path: Path) -> Path:
+    target = tmp_path / "run"
+    shutil.copytree(run_dir, target)
+    return target
+
+
+def _analysis_records(path: Path) -> list:
+    contents = read_log(path, LogKind.ANALYSIS)
+    assert not contents.truncated
+    return contents.records("/analysis")
+
+
+def test_offline_analysis_of_a_run_log(finished_run, tmp_path, capsys):
+    run_dir = _copy(finished_run, tmp_path)
+    front = read_run_log(run_dir / "run.mcap").front
+    assert main(["analyze", str(run_dir / "run.mcap"), "--quick", "--laws", "1"]) == 0
+    report = run_dir / "analysis" / "report.md"
+    text = report.read_text(encoding="utf-8")
+    assert f"`{front[0]['law']}`" in text
+    records = _analysis_records(run_dir / "analysis.mcap")
+    assert [r["law"]["infix"] for r in records] == [front[0]["law"]]
+    assert records[0]["status"] == "ok" and records[0]["source"] == "replay"
+    for figure in (run_dir / "analysis").glob("*.png"):
+        assert matplotlib.image.imread(figure).ndim == 3
+
+
+def test_analyze_rejects_a_file_that_is_not_a_run_log(tmp_path, capsys):
+    bogus = tmp_path / "run.mcap"
+    bogus.write_bytes(b"not an mcap file at all")
+    assert main(["analyze", str(bogus)]) == 2
+    error = capsys.readouterr().err.strip()
+    assert error.startswith("crystalbox: error:") and "\n" not in error
+
+
+def _wait_for(stream, needle: str, timeout: float, lines: list[str]) -> bool:
+    """Read lines from ``stream`` on a thread until one contains ``needle`` or ``timeout`` passes."""
+    found = threading.Event()
+
+    def reader() -> None:
+        try:
+            for raw in stream:
+                line = raw.decode(errors="replace")
+                lines.append(line)
+                if needle in line:
+                    found.set()
+        except (OSError, ValueError):  # the test closed the pipe after the process ended
+            pass
+
+    threading.Thread(target=reader, daemon=True).start()
+    return found.wait(timeout)
+
+
+@pytest.mark.slow
+def test_online_service_analyses_a_republished_front(finished_run, tmp_path):
+    run_dir = _copy(finished_run, tmp_path)
+    endpoint = free_tcp_endpoint()
+    command = [sys.executable, "-m", "crystalbox.cli"]
+    router = subprocess.Popen([*command, "router", "--listen", endpoint], cwd=ROOT,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    service = subprocess.Popen([*command, "-v", "analysis-service", "--connect", endpoint, "--once", "--quick",
+                                "--laws", "1", "--out", str(tmp_path / "elsewhere")],
+                               cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    lines: list[str] = []
+    try:
+        assert _wait_for(service.stderr, "waiting for fronts", READY_TIMEOUT, lines), "".join(lines)
+        assert main(["replay", str(run_dir / "run.mcap"), "--publish", "--connect", endpoint]) == 0
+        assert service.wait(ANALYSIS_TIMEOUT) == 0, "".join(lines)
+    finally:
+        for process in (service, router):
+            if process.poll() is None:
+                process.kill()
+            process.wait()
+        service.stderr.close()
+    # The publication names its run log, so the report lands beside it, not in --out.
+    assert (run_dir / "analysis" / "report.md").is_file()
+    assert not (tmp_path / "elsewhere").exists()
+    (record,) = _analysis_records(run_dir / "analysis.mcap")
+    assert record["source"] == "replay" and record["run_id"] == read_run_log(run_dir / "run.mcap").run_id

@@ -1,0 +1,94 @@
+"""The study of a law and its report: critical values against independent equilibrium searches
+and direct simulations, the report's files, the /analysis record."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from analysis import EquilibriumSettings, average, find_equilibria, is_synchronised
+from analysis.confirmation import Observable
+from analysis.continuation import ContinuationSettings
+from analysis.figures import draw_bifurcation
+from analysis.parameters import continuation_parameter
+from analysis.continuation import ContinuationProblem, continuation
+from analysis.report import analysis_record, stable_intervals, write_report
+from analysis.study import StudySettings, critical_points, locked_at, study_law
+from crystalbox import ControlLaw, Evaluation, Problem, parse_infix
+from crystalbox.runlog import check_record
+from workers.fast import FastEvaluator
+
+from .conftest import law
+
+
+def fast_pairs(pairs: Sequence[tuple[Problem, ControlLaw]]) -> list[Evaluation]:
+    cache: dict[Problem, FastEvaluator] = {}
+    return [cache.setdefault(p, FastEvaluator(p)).evaluate(l) for p, l in pairs]
+
+
+def synchronised_by_search(problem: Problem, formula: str, k: float) -> bool:
+    """Independent of the continuation: multi-start Newton + integration at one k."""
+    system = average(problem, parse_infix(formula, problem.primitives, {"k": k}))
+    base = 2.0 / np.sqrt(np.asarray(problem.network.beta))
+    search = find_equilibria(system, base, settings=EquilibriumSettings())
+    return is_synchronised(search)
+
+
+@pytest.fixture(scope="module")
+def desync_k(desync_problem):
+    system, parameter = continuation_parameter(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), "k")
+    return continuation(ContinuationProblem(system=system, parameter=parameter, bounds=(0.0, 0.2)),
+                        ContinuationSettings())
+
+
+def test_critical_values_of_the_paper_law_agree_with_independent_searches(desync_problem, desync_k):
+    critical = critical_points(desync_k)
+    lost = [c for c in critical if c.observable is Observable.SYNCHRONISED and c.locked_below]
+    assert lost, [c.sentence for c in critical]
+    k_star = lost[0].value
+    assert 0.01 < k_star < 0.03  # the paper reads about 0.05 off its figure; the computation says otherwise
+    for c in critical:
+        delta = 2e-3
+        assert locked_at(desync_k, c.value - delta) is c.locked_below
+        assert locked_at(desync_k, c.value + delta) is not c.locked_below
+    # independent: the equilibrium search of analysis.equilibria on both sides of k*
+    assert synchronised_by_search(desync_problem, "-k*xdot0", k_star - 2e-3)
+    assert not synchronised_by_search(desync_problem, "-k*xdot0", k_star + 2e-3)
+    intervals = stable_intervals(desync_k)
+    assert intervals[0][0] == 0.0 and intervals[0][1] == pytest.approx(k_star, abs=2e-4)
+
+
+@pytest.mark.slow
+def test_study_confirms_the_fold_by_simulation_and_writes_the_report(desync_problem, tmp_path):
+    settings = StudySettings(family_couplings=(0.0, 1.0), family_fractions=(0.5, 1.0), grid=5,
+                             two_parameter=True, floquet=None)
+    study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, evaluate=fast_pairs,
+                      trajectory=lambda p, l: FastEvaluator(p, flag_quenching=False).trajectory(l))
+    assert not study.notes, study.notes
+    fold = next(c for c in study.critical if c.parameter == "k" and c.locked_below)
+    assert fold.confirmation is not None and fold.confirmation.confirmed, fold.confirmation
+    assert fold.confirmation.below.verdict == "synchronised" and fold.confirmation.above.verdict == "unlocked"
+    assert study.curves and {curve.kind for curve in study.curves} >= {"fold"}
+    assert study.contours is not None and np.isfinite(study.contours.component("R0")).any()
+    report = write_report(tmp_path, desync_problem, [study], title="test report")
+    text = report.path.read_text(encoding="utf-8")
+    assert f"{fold.value:.6g}" in text and "synchronisation is lost" in text
+    for figure in report.figures:
+        image = matplotlib.image.imread(figure)
+        assert image.shape[0] > 200 and image.shape[1] > 300
+        assert f"]({figure.name})" in text
+    record = analysis_record(study, run_id="run-1", source="cli", report=report.path)
+    check_record("/analysis", record)
+    assert record["critical_values"][0]["parameter"] in ("k", "c")
+
+
+def test_bifurcation_figure_has_labelled_axes_and_a_legend(desync_k):
+    figure = draw_bifurcation([("c = 0.022", desync_k)], title="t")
+    axes = figure.axes
+    assert [a.get_ylabel() for a in axes] == ["$R_0$", "$R_1$", r"$\Delta\Theta = \psi_1$"]
+    assert all(a.get_xlabel() == "$k$" for a in axes)
+    labels = [t.get_text() for t in axes[0].get_legend().get_texts()]
+    assert "c = 0.022" in labels and "stable" in labels and "unstable" in labels and "fold" in labels
