@@ -479,12 +479,20 @@ def _open_client(config: zenoh.Config, connect: str, settings: BusSettings,
                  give_up: threading.Event | None) -> zenoh.Session:
     """``zenoh.open`` on a helper thread, so the caller can log while it waits and give up on a signal."""
     opened: queue.Queue = queue.Queue(maxsize=1)
+    abandoned = threading.Event()
+    handover = threading.Lock()  # the session goes to the caller, or is closed: never both, never neither
 
     def open_session() -> None:
         try:
-            opened.put(("ok", zenoh.open(config)))
+            session = zenoh.open(config)
         except Exception as error:  # handed to the caller, who raises it
             opened.put(("error", error))
+            return
+        with handover:
+            if not abandoned.is_set():
+                opened.put(("ok", session))
+                return
+        session.close()  # the caller gave up before the router answered
 
     threading.Thread(target=open_session, name=f"zenoh-open {connect}", daemon=True).start()
     started = time.monotonic()
@@ -495,6 +503,14 @@ def _open_client(config: zenoh.Config, connect: str, settings: BusSettings,
             kind, value = opened.get(timeout=0.25 if give_up is not None else CONNECT_WARNING_PERIOD)
         except queue.Empty:
             if give_up is not None and give_up.is_set():
+                with handover:
+                    abandoned.set()
+                    try:  # it may have opened in the meantime
+                        kind, value = opened.get_nowait()
+                    except queue.Empty:
+                        kind = None
+                if kind == "ok":
+                    value.close()
                 raise BusConnectError(f"gave up connecting to {connect}") from None
             now = time.monotonic()
             if now >= next_warning:

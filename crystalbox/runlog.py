@@ -643,6 +643,6 @@ def read_analysis_log(path: str | Path) -> tuple[Mapping[str, Any], ...]:
 __all__ = [
     "ANALYSIS_LOG_NAME", "ANALYSIS_TOPICS", "AnalysisLogWriter", "CHANNELS", "CHUNK_SIZE", "ChannelSpec", "Encoding",
     "LOG_FORMAT_VERSION", "LogContents", "LogKind", "LogWriter", "LoggedMessage", "NUMBER", "NUMBERS", "PROFILE",
-    "RUN_TOPICS", "RunLogError", "TREE", "analysis_log_path", "check_record", "decode", "encode", "from_number", "json_safe",
-    "number", "open_log", "read_analysis_log", "read_log", "schemas",
+    "RUN_TOPICS", "RunLogError", "TREE", "analysis_log_path", "check_record", "decode", "encode", "from_number",
+    "json_safe", "number", "open_log", "read_analysis_log", "read_log", "schemas",
 ]

@@ -340,3 +340,25 @@ def test_zenoh_accepts_every_key_of_a_full_configuration(certs: Path, users_file
     assert json.loads(client.get_json("transport/auth/usrpwd/user")) == "coordinator"
     assert json.loads(client.get_json("transport/link/tx/lease")) == 2500
     assert json.loads(client.get_json("connect/timeout_ms")) == -1
+
+
+def test_a_client_waits_for_a_late_router_and_says_so(monkeypatch, log_event) -> None:
+    import crystalbox.bus as bus_module
+
+    monkeypatch.setattr(bus_module, "CONNECT_WARNING_PERIOD", 0.3)
+    endpoint = free_tcp_endpoint()
+    opened: dict = {}
+
+    def open_client() -> None:
+        opened["bus"] = Bus.client(endpoint, settings=BusSettings())
+
+    with log_event("crystalbox.bus", "still connecting") as waiting:
+        thread = threading.Thread(target=open_client, daemon=True)
+        thread.start()
+        assert waiting.event.wait(timeout=10), "no 'still connecting' warning while the router was down"
+        assert "bus" not in opened
+        with Bus.router(endpoint, settings=BusSettings()):
+            thread.join(timeout=15)  # connect/retry backs off to 2 s at most
+            assert not thread.is_alive(), "the client did not connect once the router was up"
+            opened["bus"].close()
+    assert endpoint in waiting.messages[0] and "no TLS, no authentication" in waiting.messages[0]
