@@ -15,9 +15,11 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 # The main job on the embedded default: the GP search of the paper's sync preset with
-# an embedded Zenoh router and one worker per core (it stops once laws reach Γ1 = 0).
+# an embedded Zenoh router and one worker per core (it stops once laws reach Γ1 = 0);
+# the analysis service then receives the final front over Zenoh and writes
+# runs/demo/analysis/report.md with its figures.
 demo: $(STAMP)
-	$(BIN)/crystalbox run examples/sync.toml --out runs/demo
+	$(BIN)/crystalbox run examples/sync.toml --out runs/demo --analyze
 
 # Every test, the slow end-to-end ones included, on all cores.
 test: $(STAMP)

@@ -366,7 +366,8 @@ def study_law(
 
     law_result = None
     if law_parameter is not None:
-        law_result = stage(f"continuation in {parameter} over {law_bounds}", lambda: run(law_parameter, law_bounds))
+        law_result = stage(f"continuation in {parameter} over [{law_bounds[0]:.4g}, {law_bounds[1]:.4g}]",
+                           lambda: run(law_parameter, law_bounds))
     # The families and the plane zoom in on where the special points are (the nominal
     # value found by the GP may lie far beyond them, as k = 1 does for the paper's law).
     zoom = law_bounds
@@ -379,7 +380,8 @@ def study_law(
             zoom = (-reach, 0.0) if law_parameter.value < 0 else (0.0, reach)
     coupling_result = None
     if coupling is not None:
-        coupling_result = stage(f"continuation in c over {coupling_bounds}", lambda: run(coupling, coupling_bounds))
+        coupling_result = stage(f"continuation in c over [{coupling_bounds[0]:.4g}, {coupling_bounds[1]:.4g}]",
+                                lambda: run(coupling, coupling_bounds))
 
     critical: list[CriticalPoint] = []
     for continued_result in (law_result, coupling_result):

@@ -206,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     sv.add_argument("--once", action="store_true", help="exit after the first front")
     sv.add_argument("--quick", action="store_true", help="as for analyze")
     sv.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of a front")
+    sv.add_argument("--on-workers", action="store_true",
+                    help="run the direct simulations on the workers of this router (a standing deployment); "
+                    "default: the compiled kernel in this process")
     _namespace_argument(sv)
     sv.set_defaults(handler=_analysis_service_command)
 
@@ -388,7 +391,8 @@ def _analysis_service_command(args: argparse.Namespace) -> int:
     def handle(publication) -> None:
         directory = report_directory(publication, Path(args.out))
         try:
-            analyze_publication(publication, directory, settings=settings, evaluate=_pair_evaluator(None, ""),
+            evaluate = _pair_evaluator(args.connect if args.on_workers else None, args.namespace)
+            analyze_publication(publication, directory, settings=settings, evaluate=evaluate,
                                 trajectory=_trajectory, progress=_say)
         except CrystalboxError as error:  # a bad front must not end the service
             _say(f"front of run {publication.run_id} not analysed: {error}")
