@@ -95,6 +95,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed batches per figure (median)")
     parser.add_argument("--periods", type=int, default=2000, help="periods of the real evaluations")
     parser.add_argument("--real-laws", type=int, default=96, help="laws in a real-evaluation batch")
+    parser.add_argument("--real-only", action="store_true", help="only the 1 -> 2 worker speed-up")
     args = parser.parse_args()
     sizes = args.sizes or ([2, 8] if args.quick else [2, 8, 32, 64])
     base = load_config(ROOT / "examples" / "sync.toml").problem
@@ -106,7 +107,7 @@ def main() -> None:
     endpoint = free_tcp_endpoint()
     rows: list[tuple[str, str]] = []
     with Bus.router(endpoint, settings=OPEN_BUS) as bus:
-        for evaluator in ("noop", "sleep"):
+        for evaluator in () if args.real_only else ("noop", "sleep"):
             pool = Pool(endpoint, evaluator)
             try:
                 with Dispatcher(bus, tiny, settings=settings) as dispatcher:

@@ -23,8 +23,9 @@ small TOML file (:func:`load_bus_settings`), named by the environment variable
 (``transport/link/tls/*``, ``tls/HOST:PORT`` endpoints), user/password authentication
 (``transport/auth/usrpwd/*``) and, on the router, Zenoh access control
 (``access_control``: deny by default; workers may serve the evaluation keys, only
-coordinators may query them). Every key was checked against the installed Zenoh
-1.10's configuration schema (``zenoh.Config().get_json(key)``).
+coordinators may query them). Every key was read from the installed Zenoh 1.10's own
+schema (``zenoh.Config().get_json(key)``), and Zenoh rejects unknown keys and fields when
+they are inserted, so a misspelt key fails at :func:`router_config` / :func:`client_config`.
 """
 
 from __future__ import annotations

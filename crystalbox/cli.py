@@ -28,6 +28,7 @@ import functools
 import json
 import logging
 import math
+import os
 import subprocess
 import sys
 import time
@@ -48,7 +49,7 @@ from workers.fast import FastEvaluator, fast_trajectory, warm_up
 from workers.service import default_worker_id, fast_evaluator, run_workers
 
 from . import __version__
-from .bus import DEFAULT_ROUTER_ENDPOINT, Bus, run_router
+from .bus import BUS_CONFIG_ENV, DEFAULT_ROUTER_ENDPOINT, Bus, run_router
 from .config import ProblemConfig, load_config
 from .dispatch import Dispatcher, DispatchSettings
 from .errors import ConfigError, CrystalboxError, ExpressionError
@@ -77,6 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"crystalbox {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    parser.add_argument("--bus-config", metavar="FILE",
+                        help=f"bus security settings (TLS, user/password, access control; see deploy/README.md); "
+                        f"default ${BUS_CONFIG_ENV}, else an open bus on loopback")
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     ev = commands.add_parser(
@@ -147,8 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     wo.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     wo.add_argument("--procs", type=int, default=1, help="number of single-threaded evaluation processes")
-    wo.add_argument("--evaluator", choices=["fast", "noop"], default="fast",
-                    help="the compiled kernel, or a no-op for measuring the bus")
+    wo.add_argument("--evaluator", choices=["fast", "noop", "sleep"], default="fast",
+                    help="the compiled kernel, or a no-op / a 50 ms sleep for measuring the bus")
     _namespace_argument(wo)
     wo.set_defaults(handler=_worker_command)
 
@@ -156,8 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
         "router", help="run a standalone Zenoh router",
         description="Run a Zenoh router (multicast scouting off) until SIGTERM or Ctrl-C.",
     )
-    ro.add_argument("--listen", default=DEFAULT_ROUTER_ENDPOINT, metavar="ENDPOINT",
-                    help=f"endpoint to listen on (default {DEFAULT_ROUTER_ENDPOINT})")
+    ro.add_argument("--listen", action="append", metavar="ENDPOINT",
+                    help=f"endpoint to listen on; repeat for each interface (default {DEFAULT_ROUTER_ENDPOINT})")
     ro.set_defaults(handler=_router_command)
 
     an = commands.add_parser(
@@ -527,6 +531,8 @@ def _run_command(args: argparse.Namespace) -> int:
     if args.measure:
         config = dataclasses.replace(config, problem=with_measure(config.problem, FrequencyMeasure(args.measure)))
     out = args.out or Path("runs") / f"{config.problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if args.no_workers:  # show remote workers joining and leaving while the run waits for them
+        logging.getLogger("crystalbox.dispatch").setLevel(logging.INFO)
     service = None
     if args.analyze:
         if args.workers == 0:
@@ -604,7 +610,8 @@ def _worker_command(args: argparse.Namespace) -> int:
 
 
 def _router_command(args: argparse.Namespace) -> int:
-    run_router(args.listen)
+    logging.getLogger("crystalbox.bus").setLevel(logging.INFO)  # where it listens, with what security
+    run_router(args.listen or [DEFAULT_ROUTER_ENDPOINT])
     return 0
 
 
@@ -615,6 +622,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    if args.bus_config is not None:
+        # Every session (router, coordinator, workers and their child processes) reads it from here.
+        os.environ[BUS_CONFIG_ENV] = str(Path(args.bus_config).resolve()) if args.bus_config else ""
     try:
         return args.handler(args)
     except (CrystalboxError, OSError) as error:

@@ -359,12 +359,11 @@ class Dispatcher:
             if request is not None and not request.released:
                 request.released = True
                 handed_back += self._release(request)
-        if not state.inflight:
-            logger.info("worker %s left (%d live)", worker, len(self._workers))
-            self._emit(WorkerEventKind.LEAVE, worker, at)
-            return
         logger.warning("worker %s lost with %d request(s) in flight; re-dispatching %d task(s) (%d live)",
                        worker, len(state.inflight), len(handed_back), len(self._workers))
+        if not state.inflight:
+            self._emit(WorkerEventKind.LEAVE, worker, at)
+            return
         self._emit(WorkerEventKind.LOST, worker, at, task_ids=handed_back, request_ids=sorted(state.inflight),
                    reason=f"liveliness token withdrawn with {len(state.inflight)} request(s) in flight")
 
