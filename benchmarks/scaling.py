@@ -18,20 +18,14 @@ Run ``.venv/bin/python benchmarks/scaling.py [--quick]``.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-# Run as a script, this directory comes first on sys.path, and benchmarks/logging.py would
-# shadow the standard library's logging (imported by numpy, scipy, zenoh): drop it.
-if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    del sys.path[0]
-
 import argparse
 import dataclasses
 import math
 import statistics
 import subprocess
+import sys
 import time
+from pathlib import Path
 
 from crystalbox import Problem, load_config
 from crystalbox.bus import OPEN_BUS, Bus, free_tcp_endpoint

@@ -9,8 +9,8 @@ evaluations (per candidate asked for, each of which has an /evaluation message, 
 fresh evaluation; from the log without trajectories) and what the trajectories add per
 front law::
 
-    python benchmarks/logging.py                       # sync preset, 3 runs of each
-    python benchmarks/logging.py examples/desync.toml --repeats 5 --workers 2
+    python benchmarks/run_log.py                       # sync preset, 3 runs of each
+    python benchmarks/run_log.py examples/desync.toml --repeats 5 --workers 2
 
 All runs must find the same front (same seed); the benchmark checks it. Timings on a
 shared machine are noisy: compare the medians of one invocation only.
