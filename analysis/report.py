@@ -157,6 +157,10 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
         for point in study.critical:
             check = point.confirmation
             verdict = "not run" if check is None else check.sentence
+            if check is not None and not check.confirmed and point.point.kind == "hopf":
+                verdict += (" At a Hopf point the averaged state turns into an oscillation (a torus of the full "
+                            "system) whose frequencies can stay locked on average, so |ΔΩ| need not change there; "
+                            "the Floquet multipliers below are the sharper test.")
             label = "c" if point.parameter in ("c", "c2") else point.parameter
             lines.append(f"| {label} | {point.value:.8g} | {point.point.kind} | {'yes' if point.point.located else 'no'}"
                          f" | {point.meaning} = {point.value:.6g} | {verdict} |")

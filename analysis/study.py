@@ -29,7 +29,7 @@ import logging
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -190,7 +190,6 @@ class LawStudy:
     kuramoto: KuramotoTrace | None = None
     notes: tuple[str, ...] = ()
     seconds: float = 0.0
-    figures: dict[str, str] = field(default_factory=dict)
 
     @property
     def infix(self) -> str:
