@@ -13,6 +13,12 @@ A law arrives as a :class:`crystalbox.ControlLaw` (prefix tokens and constant va
   coefficients of the controlled model (the paper's ``a0, a1, c0, c1``), and
 * a one-line description ("linear velocity feedback on oscillator 0 with gain 26.02").
 
+A law may read mean-field sensors (``X``, ``Xdot`` over all oscillators, ``X_c<m>``,
+``Xdot_c<m>`` over cluster m). They are linear in the per-oscillator states, so
+:func:`expand_mean_fields` replaces each by its per-oscillator sum (``Xdot →
+Σ_j xdot<j> / N``) before anything else: the law then folds, classifies and averages
+exactly as the same law written with the sums.
+
 Nothing here parses strings: the expression is built from the token list by
 :func:`crystalbox.to_sympy`.
 """
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import enum
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +35,54 @@ import sympy
 
 from crystalbox import ControlLaw, ExpressionError, Problem, to_sympy
 from crystalbox.expression import symbol, to_latex
+from crystalbox.model import OscillatorNetwork, sensor_weights
 
 _SENSOR = re.compile(r"^(x|xdot)(0|[1-9][0-9]*)$")
+
+
+def _state_symbol(index: int, size: int) -> sympy.Symbol:
+    return symbol(f"x{index}") if index < size else symbol(f"xdot{index - size}")
+
+
+def _weight(value: float) -> sympy.Expr:
+    # 1/N as the exact rational it stands for, so the symbolic averages stay exact.
+    inverse = 1.0 / value if value else 0.0
+    if inverse and abs(inverse - round(inverse)) < 1e-9 * abs(inverse):
+        return sympy.Rational(1, round(inverse))
+    return sympy.Float(value)
+
+
+def sensor_expression(name: str, network: OscillatorNetwork) -> sympy.Expr:
+    """A sensor as a sympy expression in the per-oscillator states ``x<j>``, ``xdot<j>``.
+
+    Mean fields follow the model's definition (:func:`crystalbox.model.sensor_weights`):
+    ``X = (1/N) Σ_j x<j>``, ``Xdot = (1/N) Σ_j xdot<j>``, and ``X_c<m>``, ``Xdot_c<m>``
+    the means over the oscillators of cluster m. A state component is its own symbol.
+
+    Raises
+    ------
+    ExpressionError
+        If the name is no sensor of this network.
+    """
+    try:
+        pairs = sensor_weights(name, network)
+    except ValueError as error:
+        raise ExpressionError(str(error)) from None
+    return sympy.Add(*(_weight(w) * _state_symbol(i, network.size) for i, w in pairs))
+
+
+def expand_mean_fields(expression: sympy.Expr, network: OscillatorNetwork, sensors: Sequence[str]) -> sympy.Expr:
+    """Replace every mean-field sensor symbol among ``sensors`` by its per-oscillator sum.
+
+    A mean field is linear in the states, so a law in ``Xdot`` averages exactly as the
+    same law in ``Σ_j xdot<j> / N``. Only names listed in ``sensors`` are replaced (a
+    constant that happens to be called ``X`` is left alone); an expression without mean
+    fields is returned unchanged.
+    """
+    names = {s.name for s in expression.free_symbols} & {n for n in sensors if not _SENSOR.match(n)}
+    if not names:
+        return expression
+    return expression.xreplace({symbol(n): sensor_expression(n, network) for n in names})
 
 
 class LawKind(enum.StrEnum):
@@ -164,13 +217,41 @@ def _classify(folded: sympy.Expr, sensors: tuple[sympy.Symbol, ...]) -> LawKind:
     return LawKind.LINEAR if degree <= 1 else LawKind.POLYNOMIAL
 
 
-def _describe(kind: LawKind, folded: sympy.Expr, gains: tuple[tuple[str, float], ...], offset: float) -> str:
+def _mean_field_gains(
+    gains: tuple[tuple[str, float], ...], size: int
+) -> tuple[tuple[tuple[str, float], ...], list[tuple[str, float]]]:
+    """Split off equal gains on every x<j> (or every xdot<j>): a mean-field term, gain N·ℓ.
+
+    With 100 oscillators ``k·Xdot`` would otherwise read as 100 clauses. Pairs keep the
+    per-oscillator wording of the paper's two-oscillator laws.
+    """
+    if size < 3:
+        return gains, []
+    mean_fields = []
+    rest = dict(gains)
+    for component, what in (("x", "position"), ("xdot", "velocity")):
+        names = [f"{component}{j}" for j in range(size)]
+        values = [rest.get(n) for n in names]
+        if None in values or not np.allclose(values, values[0], rtol=1e-12, atol=0.0):
+            continue
+        mean_fields.append((what, size * float(np.mean(values))))
+        for n in names:
+            del rest[n]
+    return tuple(rest.items()), mean_fields
+
+
+def _describe(
+    kind: LawKind, folded: sympy.Expr, gains: tuple[tuple[str, float], ...], offset: float, size: int
+) -> str:
     if kind is LawKind.ZERO:
         return "no control (u = 0)"
     if kind is LawKind.CONSTANT:
         return f"constant forcing u = {offset:.4g} (it averages out at first order)"
     if kind is LawKind.LINEAR:
         parts = []
+        gains, mean_fields = _mean_field_gains(gains, size)
+        for what, gain in mean_fields:
+            parts.append(f"linear mean-field {what} feedback on all {size} oscillators with gain {-gain:.4g}")
         for name, gain in gains:
             kind_name, index = _SENSOR.match(name).groups()
             what = "velocity" if kind_name == "xdot" else "position"
@@ -210,8 +291,12 @@ def prepare_law(law: ControlLaw, problem: Problem) -> PreparedLaw:
         non-finite constant.
     """
     size = problem.network.size
-    expression = fold_constants(to_sympy(law, substitute_constants=False))
-    folded = sympy.simplify(fold_constants(to_sympy(law, substitute_constants=True)))
+
+    def expanded(e: sympy.Expr) -> sympy.Expr:
+        return expand_mean_fields(e, problem.network, problem.primitives.sensors)
+
+    expression = fold_constants(expanded(to_sympy(law, substitute_constants=False)))
+    folded = sympy.simplify(fold_constants(expanded(to_sympy(law, substitute_constants=True))))
     folded = integral_floats(fold_constants(folded))
     sensors = sensor_symbols(folded)
     for s in sensor_symbols(expression):
@@ -235,7 +320,7 @@ def prepare_law(law: ControlLaw, problem: Problem) -> PreparedLaw:
         gains=gains,
         offset=offset,
         coefficients=coefficients,
-        description=_describe(kind, folded, gains, offset),
+        description=_describe(kind, folded, gains, offset, problem.network.size),
     )
 
 

@@ -40,13 +40,18 @@ def _expression(member: Scored) -> str:
         return to_infix(member.law)
 
 
-def front_table(front: Sequence[Scored]) -> str:
-    """A plain-text table: Γ1, length, simplified law (constants substituted), fitted constants, flags."""
-    rows = [("Γ1", "length", "law (simplified)", "constants", "flags")]
+def front_table(front: Sequence[Scored], cost_names: Sequence[str] | None = None) -> str:
+    """A plain-text table: Γ1, length, simplified law (constants substituted), fitted constants, flags.
+
+    With ``cost_names`` (the problem's cost kinds, in order) every cost but the length
+    gets a column under its name instead of the paper's single Γ1.
+    """
+    named = [(i, name) for i, name in enumerate(cost_names or ()) if name != "length"] or [(0, "Γ1")]
+    rows = [tuple(name for _, name in named) + ("length", "law (simplified)", "constants", "flags")]
     for member in front:
-        first = member.costs[0]
+        costs = tuple(member.costs[i] for i, _ in named)
         rows.append((
-            f"{first:.6g}" if math.isfinite(first) else str(first),
+            *(f"{cost:.6g}" if math.isfinite(cost) else str(cost) for cost in costs),
             str(member.law.length),
             _expression(member),
             ", ".join(f"{name} = {value:.6g}" for name, value in member.law.constants) or "-",

@@ -43,7 +43,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from crystalbox import ControlLaw, Evaluation, Problem, ProblemConfig
+from crystalbox import ControlLaw, CostKind, Evaluation, Problem, ProblemConfig
 from crystalbox.bus import DEFAULT_ROUTER_ENDPOINT, Bus
 from crystalbox.config import search_problem
 from crystalbox.dispatch import Dispatcher, DispatchSettings, WorkerEvent, publish_front
@@ -286,7 +286,10 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
         front = evolution.front()
     json_path, table_path = out / "front.json", out / "front.txt"
     json_path.write_text(front_json(front), encoding="utf-8")
-    table_path.write_text(front_table(front), encoding="utf-8")
+    costs = problem.objectives.costs
+    paper_costs = len(costs) == 2 and costs[1] is CostKind.LENGTH and not problem.objectives.needs_trajectory
+    table_path.write_text(front_table(front, None if paper_costs else [kind.value for kind in costs]),
+                          encoding="utf-8")
     return RunResult(
         front=front, generations=tuple(records), stopped_early=evolution.stopped_early, seed=config.gp.seed,
         evaluations=sum(r.evaluated for r in records), cache_hits=sum(r.cache_hits for r in records),

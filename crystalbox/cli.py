@@ -424,17 +424,24 @@ def evaluation_record(formula: str, evaluation: Evaluation, elapsed_ms: float) -
     }
 
 
+_PER_OSCILLATOR_COLUMNS = 4
+
+
 class _Table:
     """Rows printed as they are computed, in fixed-width columns."""
 
     def __init__(self, problem: Problem, law_width: int) -> None:
-        size = problem.network.size
-        cost_names = ["Γ1" if kind is not CostKind.LENGTH else "length" for kind in problem.objectives.costs]
+        # A population's Ω and amplitudes do not fit a row: from this size on only the costs.
+        self.size = size = problem.network.size if problem.network.size <= _PER_OSCILLATOR_COLUMNS else 0
+        cost_names = [
+            "length" if kind is CostKind.LENGTH else "Γ1" if kind.value.endswith("freq_diff") else kind.value
+            for kind in problem.objectives.costs
+        ]
         self.law_width = max(law_width, 3)
         self.columns = (
             [("law", self.law_width)]
             + [(f"Ω{j}", 9) for j in range(size)]
-            + [(name, 9 if name == "Γ1" else 6) for name in cost_names]
+            + [(name, 6 if name == "length" else max(9, len(name))) for name in cost_names]
             + [(f"amp{j}", 9) for j in range(size)]
         )
 
@@ -445,7 +452,7 @@ class _Table:
 
     def row(self, formula: str, evaluation: Evaluation) -> str:
         values = [formula.ljust(self.law_width)]
-        numbers = list(evaluation.omega) + list(evaluation.costs) + list(evaluation.amplitude)
+        numbers = list(evaluation.omega[:self.size]) + list(evaluation.costs) + list(evaluation.amplitude[:self.size])
         for (name, width), value in zip(self.columns[1:], numbers, strict=True):
             if name == "length":
                 values.append(f"{int(value)}".rjust(width))
@@ -512,7 +519,7 @@ def _show_progress(report: Progress) -> None:
     best = "-" if report.best_first_cost is None else f"{report.best_first_cost:.6g}"
     print(
         f"\rgeneration {report.generation}: {report.done}/{report.total} evaluated, "
-        f"{report.per_second:.0f}/s, {report.workers_alive} workers, best Γ1 {best}, "
+        f"{report.per_second:.0f}/s, {report.workers_alive} workers, best first cost {best}, "
         f"cache hits {report.cache_hits}   ",
         end="", file=sys.stderr, flush=True,
     )

@@ -22,10 +22,11 @@ from typing import Any
 from .errors import ConfigError
 from .expression import DEFAULT_MAX_BYTES, DEFAULT_MAX_HEIGHT, DEFAULT_MAX_NODES, TreeLimits
 from .frequency import FrequencyMeasure, MeasureSettings
-from .model import OscillatorNetwork, default_sensors, sensor_index
+from .model import OscillatorNetwork, default_sensors, sensor_weights
 from .primitives import FUNCTIONS, PAPER_FUNCTION_SET, Primitives
 from .problem import ConstantFit, ConstantOptimizer, CostKind, Objectives, Problem
 from .simulation import Integrator, KernelSettings, SimulationSettings
+from .topology import Distribution, CouplingForm, Normalisation, Topology, adjacency, coupling_matrix, draw
 
 
 class TreeGeneration(enum.StrEnum):
@@ -232,38 +233,143 @@ def _probability(x: float) -> str | None:
 # ------------------------------------------------------------------------------ sections
 
 
+def _seed(table: _Table) -> int:
+    return table.integer("seed", minimum=0)
+
+
+def _drawn(value: object, key: str, size: int | None, check: Callable[[float], str | None] | None
+           ) -> tuple[float, ...]:
+    """N values from a distribution table ``{distribution = ..., seed = ...}``."""
+    table = _Table(value, key)
+    kind = table.choice("distribution", Distribution)
+    if size is None:
+        raise ConfigError(f"{key}: a drawn value needs oscillators.count (how many oscillators)")
+    if kind is Distribution.NORMAL:
+        first = table.number("mean")
+        second = table.number("std", check=_non_negative)
+    else:
+        first = table.number("low")
+        second = table.number("high")
+        if not first < second:
+            raise ConfigError(f"{table.key('high')} must be > {table.key('low')} ({_show(first)}), got {_show(second)}")
+    values = draw(kind, size, seed=_seed(table), first=first, second=second)
+    table.finish()
+    if check is not None:
+        for i, v in enumerate(values):
+            problem = check(v)
+            if problem:
+                raise ConfigError(f"{key} drew {key}[{i}] = {v:.6g}, which must be {problem}: change the distribution")
+    return values
+
+
+def _per_oscillator(table: _Table, name: str, size: int | None, default: Any = _MISSING,
+                    check: Callable[[float], str | None] | None = None, scalar_ok: bool = False
+                    ) -> tuple[float, ...]:
+    """A list of N numbers, one number for all (``scalar_ok``), or a distribution table."""
+    value = table.raw(name, default)
+    if isinstance(value, dict):
+        return _drawn(value, table.key(name), size, check)
+    return table.vector(name, size, default, check=check, scalar_ok=scalar_ok)
+
+
+def _coupling_matrix(coupling: _Table, name: str, size: int, clusters: tuple[int, ...]
+                     ) -> tuple[tuple[float, ...], ...]:
+    """An explicit N×N matrix, or a generated one from ``{topology = ...}``."""
+    value = coupling.raw(name, None)
+    if value is None:
+        return tuple((0.0,) * size for _ in range(size))
+    if not isinstance(value, dict):
+        return coupling.matrix(name, size)
+    table = _Table(value, coupling.key(name))
+    topology = table.choice("topology", Topology)
+    options: dict[str, Any] = {}
+    if topology is Topology.RING:
+        options["neighbours"] = table.integer("neighbours", 1, minimum=1)
+    elif topology is Topology.RANDOM:
+        options["probability"] = table.number("probability", check=_probability)
+        options["seed"] = _seed(table)
+    elif topology is Topology.HIERARCHICAL:
+        if not clusters:
+            raise ConfigError(f"{table.key('topology')} = 'hierarchical' needs oscillators.clusters (cluster sizes)")
+        options.update(clusters=clusters, inside=table.number("inside"), between=table.number("between"))
+    form = table.choice("form", CouplingForm, CouplingForm.DIFFUSIVE)
+    normalisation = table.choice("normalise", Normalisation, Normalisation.NONE)
+    table.finish()
+    try:
+        a = adjacency(topology, size, **options)
+    except ValueError as error:
+        raise ConfigError(f"{table.path}: {error}") from None
+    return coupling_matrix(a, form=form, normalisation=normalisation)
+
+
+def _actuator(control: _Table, network: dict, size: int) -> tuple[float, ...]:
+    """Gains g_i: a list, ``"all"``, or ``{cluster = k, gain = g}`` (u into cluster k only)."""
+    value = control.raw("actuator", "all")
+    if value == "all":
+        return (1.0,) * size
+    if isinstance(value, dict):
+        table = _Table(value, control.key("actuator"))
+        cluster = table.integer("cluster", minimum=0)
+        gain = table.number("gain", 1.0)
+        table.finish()
+        clusters = network["clusters"]
+        if cluster >= len(clusters):
+            raise ConfigError(f"{table.key('cluster')} must name one of the {len(clusters)} cluster(s) of "
+                              f"oscillators.clusters, got {cluster}")
+        start = sum(clusters[:cluster])
+        return tuple(gain if start <= i < start + clusters[cluster] else 0.0 for i in range(size))
+    if isinstance(value, str):
+        raise ConfigError(f"{control.key('actuator')} must be \"all\", a list of {size} gains or "
+                          f"{{cluster = k, gain = g}}, got {_show(value)}")
+    return control.vector("actuator", size)
+
+
 def _network(root: _Table, control: _Table) -> OscillatorNetwork:
     oscillators = root.table("oscillators")
-    omega = oscillators.vector("omega", None, check=_positive)
+    count = oscillators.raw("count", None)
+    if count is not None:
+        count = oscillators.integer("count", minimum=1)
+    omega = _per_oscillator(oscillators, "omega", count, check=_positive)
     if not omega:
         raise ConfigError("oscillators.omega must list at least one frequency")
     size = len(omega)
-    network = dict(
+    if count is not None and count != size:
+        raise ConfigError(f"oscillators.omega must have oscillators.count = {count} entries, got {size}")
+    raw_clusters = oscillators.raw("clusters", [])
+    if not isinstance(raw_clusters, list) or not all(
+        isinstance(c, int) and not isinstance(c, bool) and c >= 1 for c in raw_clusters
+    ):
+        raise ConfigError(f"oscillators.clusters must be a list of cluster sizes >= 1, got {_show(raw_clusters)}")
+    clusters = tuple(raw_clusters)
+    if clusters and sum(clusters) != size:
+        raise ConfigError(f"oscillators.clusters must add up to the {size} oscillators, got {sum(clusters)}")
+    network: dict[str, Any] = dict(
         omega=omega,
-        alpha=oscillators.vector("alpha", size, check=_non_negative, scalar_ok=True),
-        beta=oscillators.vector("beta", size, check=_positive, scalar_ok=True),
-        x_initial=oscillators.vector("x_initial", size),
-        xdot_initial=oscillators.vector("xdot_initial", size),
+        alpha=_per_oscillator(oscillators, "alpha", size, check=_non_negative, scalar_ok=True),
+        beta=_per_oscillator(oscillators, "beta", size, check=_positive, scalar_ok=True),
+        x_initial=_per_oscillator(oscillators, "x_initial", size, scalar_ok=True),
+        xdot_initial=_per_oscillator(oscillators, "xdot_initial", size, scalar_ok=True),
     )
+    if clusters:  # only then: a network without clusters keeps its old problem hash
+        network["clusters"] = clusters
     oscillators.finish()
     coupling = root.table("coupling")
-    zeros = [[0.0] * size for _ in range(size)]
     network.update(
         c1=coupling.number("c1", 0.0),
         c2=coupling.number("c2", 0.0),
-        kappa=coupling.matrix("kappa", size, zeros),
-        epsilon=coupling.matrix("epsilon", size, zeros),
+        kappa=_coupling_matrix(coupling, "kappa", size, clusters),
+        epsilon=_coupling_matrix(coupling, "epsilon", size, clusters),
     )
     coupling.finish()
-    network["actuator"] = control.vector("actuator", size, [1.0] * size)
+    network["actuator"] = _actuator(control, {"clusters": clusters}, size)
     return OscillatorNetwork(**network)
 
 
-def _primitives(control: _Table, size: int) -> Primitives:
-    sensors = control.strings("sensors", list(default_sensors(size)))
+def _primitives(control: _Table, network: OscillatorNetwork) -> Primitives:
+    sensors = control.strings("sensors", list(default_sensors(network.size)))
     for i, name in enumerate(sensors):
         try:
-            sensor_index(name, size)
+            sensor_weights(name, network)
         except ValueError as error:
             raise ConfigError(f"control.sensors[{i}]: {error}") from None
     functions = control.strings("functions", list(PAPER_FUNCTION_SET))
@@ -417,7 +523,7 @@ def parse_config(data: dict, *, name: str = "problem") -> ProblemConfig:
     description = root.string("description", "")
     control = root.table("control")
     network = _network(root, control)
-    primitives = _primitives(control, network.size)
+    primitives = _primitives(control, network)
     problem = Problem(
         name=problem_name,
         network=network,

@@ -27,10 +27,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .expression import ControlLaw
-from .frequency import FrequencyMeasure, amplitudes, observed_frequencies
-from .model import OscillatorNetwork
-from .problem import CostKind, Problem
+from .expression import ControlLaw, law_series
+from .frequency import FrequencyMeasure, amplitudes, kuramoto_order_parameter, observed_frequencies, transient_start
+from .model import OscillatorNetwork, sensor_readout
+from .problem import TRAJECTORY_COSTS, CostKind, Problem
 from .simulation import IntegrationStatus, SimulationSettings, Trajectory, simulate
 
 logger = logging.getLogger(__name__)
@@ -60,23 +60,76 @@ class Evaluation:
     rhs_calls: int
 
 
+@dataclass(frozen=True, slots=True, kw_only=True)
+class PopulationMeasures:
+    """What the trajectory costs read: ⟨r⟩ and ⟨u²⟩ over the window after the transient."""
+
+    mean_r: float
+    effort: float
+
+
+def population_measures(problem: Problem, law: ControlLaw, states: np.ndarray) -> PopulationMeasures | None:
+    """⟨r⟩ and ⟨u²⟩ from the samples of the whole state (pure, vectorised).
+
+    r(t) is :func:`~crystalbox.frequency.kuramoto_order_parameter` of the positions over
+    the samples from ``transient_start(n, measure.transient_fraction)`` on (the Hilbert
+    transform sees that window only, so the transient's drift does not bend the phases);
+    u is the law evaluated on the same samples (:func:`~crystalbox.expression.law_series`).
+    Both evaluators call this on their own samples, so they differ only in integration.
+
+    Returns
+    -------
+    PopulationMeasures or None
+        None if u is not finite along the samples (scored as ``non_finite``).
+    """
+    network = problem.network
+    size = network.size
+    start = transient_start(len(states), problem.measure.transient_fraction)
+    window = states[start:]
+    mean_r = float(np.mean(kuramoto_order_parameter(window[:, :size])))
+    readout = sensor_readout(problem.primitives.sensors, network)
+    readings = readout.readings(window)
+    columns = {
+        name: window[:, i] if i < readout.state_size else readings[:, i - readout.state_size]
+        for name, i in readout.positions.items()
+    }
+    u = law_series(law, columns, len(window))
+    with np.errstate(over="ignore", invalid="ignore"):
+        effort = float(np.mean(u * u))
+    if not math.isfinite(effort):
+        return None
+    return PopulationMeasures(mean_r=mean_r, effort=effort)
+
+
 def frequency_spread(omega: np.ndarray) -> float:
     """max Ω − min Ω, which is |Ω0 − Ω1| for two oscillators."""
     return float(np.max(omega) - np.min(omega))
 
 
-def costs_of(problem: Problem, law: ControlLaw, omega: np.ndarray | None) -> tuple[float, ...]:
-    """The problem's costs for a law; ``omega=None`` means penalised."""
+def costs_of(
+    problem: Problem, law: ControlLaw, omega: np.ndarray | None, population: PopulationMeasures | None = None
+) -> tuple[float, ...]:
+    """The problem's costs for a law; ``omega=None`` means penalised.
+
+    The trajectory costs (``mean_r``, ``one_minus_mean_r``, ``effort``) read
+    ``population``; without it they are penalised too.
+    """
     values = []
     for kind in problem.objectives.costs:
         if kind is CostKind.LENGTH:
             values.append(float(law.length))
-        elif omega is None:
+        elif omega is None or (kind in TRAJECTORY_COSTS and population is None):
             values.append(problem.objectives.penalty)
         elif kind is CostKind.ABS_FREQ_DIFF:
             values.append(frequency_spread(omega))
-        else:
+        elif kind is CostKind.EXP_NEG_ABS_FREQ_DIFF:
             values.append(math.exp(-frequency_spread(omega)))
+        elif kind is CostKind.MEAN_R:
+            values.append(population.mean_r)
+        elif kind is CostKind.ONE_MINUS_MEAN_R:
+            values.append(1.0 - population.mean_r)
+        else:
+            values.append(population.effort)
     return tuple(values)
 
 
@@ -90,13 +143,18 @@ def score_measurements(
     *,
     steps: int,
     rhs_calls: int,
+    population: PopulationMeasures | None = None,
 ) -> Evaluation:
     """Costs, flags and penalty from measured frequencies and amplitudes (pure).
 
     Every evaluator (the reference here, the workers' compiled kernel) ends in this one
-    function, so they cannot disagree on what a measurement scores.
+    function, so they cannot disagree on what a measurement scores. ``population`` is
+    :func:`population_measures` of the samples when the problem has trajectory costs;
+    None there means u left the floats along the samples (``non_finite``).
     """
     size = problem.network.size
+    if status.ok and problem.objectives.needs_trajectory and population is None:
+        status = IntegrationStatus.NON_FINITE
     if not status.ok:
         nan = (math.nan,) * size
         return Evaluation(
@@ -116,7 +174,7 @@ def score_measurements(
         law=law,
         omega=tuple(float(w) for w in omega),
         amplitude=tuple(float(a) for a in amplitude),
-        costs=costs_of(problem, law, None if penalised else omega),
+        costs=costs_of(problem, law, None if penalised else omega, population),
         flags=tuple(flags),
         penalty=NO_FREQUENCY if penalised else None,
         penalty_message=NO_FREQUENCY_MESSAGE if penalised else None,
@@ -130,14 +188,17 @@ def score_trajectory(
 ) -> Evaluation:
     """Measure a simulated trajectory and score it (pure; no simulation)."""
     size = problem.network.size
+    population = None
     if trajectory.status.ok:
         omega = observed_frequencies(trajectory.t, trajectory.x, problem.measure)
         amplitude = amplitudes(trajectory.x, problem.measure.amplitude_window_fraction)
+        if problem.objectives.needs_trajectory:
+            population = population_measures(problem, law, trajectory.states)
     else:
         omega = amplitude = np.full(size, np.nan)
     return score_measurements(
         problem, law, trajectory.status, omega, amplitude, uncontrolled_amplitude,
-        steps=trajectory.steps, rhs_calls=trajectory.rhs_calls,
+        steps=trajectory.steps, rhs_calls=trajectory.rhs_calls, population=population,
     )
 
 

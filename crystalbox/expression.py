@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import msgpack
+import numpy as np
 import sympy
 from deap import gp
 
@@ -478,6 +479,10 @@ def latex_name(name: str) -> str:
         return rf"\dot{{x}}_{{{name[4:]}}}"
     if name.startswith("x") and name[1:].isdigit():
         return f"x_{{{name[1:]}}}"
+    mean_field = {"X": r"\bar{x}", "Xdot": r"\dot{\bar{x}}"}
+    base, _, cluster = name.partition("_c")
+    if base in mean_field and (not cluster or cluster.isdigit()):
+        return mean_field[base] + (f"_{{c{cluster}}}" if cluster else "")
     return name
 
 
@@ -508,6 +513,45 @@ def law_function(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Callab
         else:
             stack.append(_sensor_node(sensor_positions[token]))
     return stack[0]
+
+
+_SERIES_FUNCTIONS: dict[str, Callable[..., np.ndarray]] = {
+    "add": np.add, "sub": np.subtract, "mul": np.multiply, "neg": np.negative,
+    "sin": np.sin, "cos": np.cos, "exp": np.exp,
+}
+
+
+def law_series(law: ControlLaw, sensors: Mapping[str, np.ndarray], length: int) -> np.ndarray:
+    """The law evaluated along sampled sensor series, vectorised (no ``eval``).
+
+    Parameters
+    ----------
+    law
+        A validated law.
+    sensors
+        ``name -> array of shape (length,)`` for every sensor the law reads.
+    length
+        Number of samples (a constant law gives a constant series of this length).
+
+    Returns
+    -------
+    numpy.ndarray
+        u at every sample; ±inf or NaN where the law leaves the floats (no warning).
+    """
+    values = law.constant_values
+    stack: list[np.ndarray] = []
+    with np.errstate(all="ignore"):
+        for token in reversed(law.tokens):
+            if isinstance(token, float):
+                stack.append(np.full(length, token))
+            elif token in FUNCTIONS:
+                args = [stack.pop() for _ in range(FUNCTIONS[token].arity)]
+                stack.append(_SERIES_FUNCTIONS[token](*args))
+            elif token in values:
+                stack.append(np.full(length, values[token]))
+            else:
+                stack.append(np.asarray(sensors[token], dtype=float))
+    return np.broadcast_to(stack[0], (length,)).copy()
 
 
 def _constant_node(value: float) -> Callable[[Sequence[float]], float]:

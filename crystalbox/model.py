@@ -7,18 +7,28 @@ For oscillators ``i = 0 … N-1``::
 where ``u(s)`` is the control law evaluated on the sensor readings ``s`` and ``g`` is the
 actuator gain vector (the paper's global actuator is ``g = (1, …, 1)``).
 
-The state vector is laid out as ``(x_0, …, x_{N-1}, ẋ_0, …, ẋ_{N-1})``; sensors name its
-components: ``x0 … x{N-1}`` for positions and ``xdot0 … xdot{N-1}`` for velocities.
+The state vector is laid out as ``(x_0, …, x_{N-1}, ẋ_0, …, ẋ_{N-1})``. Sensors are
+linear read-outs of it: ``x0 … x{N-1}`` and ``xdot0 … xdot{N-1}`` name single components;
+``X`` and ``Xdot`` are the population's mean fields ``mean_i x_i`` and ``mean_i ẋ_i``, and
+``X_c<k>``, ``Xdot_c<k>`` the means over cluster k (clusters are contiguous blocks of
+oscillators, ``OscillatorNetwork.clusters`` gives their sizes). A mean-field sensor is
+what a single electrode records from a large population.
 """
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 _SENSOR_PATTERN = re.compile(r"^(x|xdot)(0|[1-9][0-9]*)$")
+_MEAN_FIELD_PATTERN = re.compile(r"^(X|Xdot)(?:_c(0|[1-9][0-9]*))?$")
+
+# A field with this metadata is left out of the canonical wire form while it has its
+# default value, so adding it kept the problem hash of every existing problem unchanged.
+WIRE_OMIT_DEFAULT = {"wire_omit_default": True}
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -39,6 +49,28 @@ class OscillatorNetwork:
     actuator: tuple[float, ...]
     x_initial: tuple[float, ...]
     xdot_initial: tuple[float, ...]
+    # Sizes of contiguous clusters of oscillators (empty: no clusters); they sum to N.
+    clusters: tuple[int, ...] = field(default=(), metadata=WIRE_OMIT_DEFAULT)
+
+    def __post_init__(self) -> None:
+        if self.clusters and (sum(self.clusters) != len(self.omega) or min(self.clusters) < 1):
+            raise ValueError(
+                f"OscillatorNetwork.clusters must be positive sizes summing to N = {len(self.omega)}, "
+                f"got {self.clusters}"
+            )
+
+    def cluster_members(self, cluster: int) -> range:
+        """Indices of the oscillators of cluster ``cluster``.
+
+        Raises
+        ------
+        ValueError
+            If the network has no such cluster.
+        """
+        if not 0 <= cluster < len(self.clusters):
+            raise ValueError(f"cluster {cluster} does not exist: the network has {len(self.clusters)} cluster(s)")
+        start = sum(self.clusters[:cluster])
+        return range(start, start + self.clusters[cluster])
 
     @property
     def size(self) -> int:
@@ -125,8 +157,9 @@ def default_sensors(size: int) -> tuple[str, ...]:
 
 
 def is_sensor_name(name: str) -> bool:
-    """Whether ``name`` has the form of a state component (``x3``, ``xdot0``)."""
-    return _SENSOR_PATTERN.match(name) is not None
+    """Whether ``name`` has the form of a sensor: a state component (``x3``, ``xdot0``) or
+    a mean field (``X``, ``Xdot``, ``X_c2``, ``Xdot_c0``)."""
+    return _SENSOR_PATTERN.match(name) is not None or _MEAN_FIELD_PATTERN.match(name) is not None
 
 
 def sensor_index(name: str, size: int) -> int:
@@ -144,3 +177,91 @@ def sensor_index(name: str, size: int) -> int:
     if index >= size:
         raise ValueError(f"sensor {name!r} refers to oscillator {index}, but the network has {size}")
     return index if kind == "x" else size + index
+
+
+def sensor_weights(name: str, network: OscillatorNetwork) -> tuple[tuple[int, float], ...]:
+    """The sensor as a linear read-out: ``(state index, weight)`` pairs, reading = Σ w y[i].
+
+    Raises
+    ------
+    ValueError
+        If the name is no sensor of this network (an oscillator or cluster it lacks).
+    """
+    size = network.size
+    if _SENSOR_PATTERN.match(name):
+        return ((sensor_index(name, size), 1.0),)
+    match = _MEAN_FIELD_PATTERN.match(name)
+    if match is None:
+        raise ValueError(f"sensor {name!r} is not a state component (x<i>, xdot<i>) nor a mean field "
+                         "(X, Xdot, X_c<k>, Xdot_c<k>)")
+    offset = 0 if match.group(1) == "X" else size
+    if match.group(2) is None:
+        members: Sequence[int] = range(size)
+    else:
+        try:
+            members = network.cluster_members(int(match.group(2)))
+        except ValueError as error:
+            raise ValueError(f"sensor {name!r}: {error}") from None
+    weight = 1.0 / len(members)
+    return tuple((offset + i, weight) for i in members)
+
+
+@dataclass(frozen=True, slots=True)
+class SensorReadout:
+    """Where a law finds its sensors: state components directly, mean fields as readings.
+
+    ``positions[name]`` indexes the extended vector ``(state, readings)``: below 2N a state
+    component, from 2N on reading ``positions[name] - 2N``. The readings are a sparse
+    (CSR) product ``W @ state``; ``pointers``, ``indices`` and ``weights`` are W's arrays.
+    """
+
+    state_size: int
+    positions: dict[str, int]
+    pointers: np.ndarray
+    indices: np.ndarray
+    weights: np.ndarray
+
+    @property
+    def reading_count(self) -> int:
+        return len(self.pointers) - 1
+
+    def readings(self, states: np.ndarray) -> np.ndarray:
+        """Mean-field readings of states, shape ``(..., 2N) -> (..., R)``.
+
+        One dense product with the (R × 2N) weight matrix: R is a handful of sensors, and
+        a BLAS product over many samples beats gathering the columns of each reading.
+        """
+        matrix = np.zeros((self.reading_count, self.state_size))
+        for r in range(self.reading_count):
+            lo, hi = self.pointers[r], self.pointers[r + 1]
+            matrix[r, self.indices[lo:hi]] = self.weights[lo:hi]
+        # contiguous: numpy multiplies by a transposed view without BLAS, 100× slower
+        return states @ np.ascontiguousarray(matrix.T)
+
+
+def sensor_readout(sensors: Sequence[str], network: OscillatorNetwork) -> SensorReadout:
+    """How to read the named sensors from the state of ``network``.
+
+    Raises
+    ------
+    ValueError
+        As :func:`sensor_weights`.
+    """
+    state_size = 2 * network.size
+    positions: dict[str, int] = {}
+    pointers = [0]
+    indices: list[int] = []
+    weights: list[float] = []
+    for name in sensors:
+        pairs = sensor_weights(name, network)
+        if _SENSOR_PATTERN.match(name):
+            positions[name] = pairs[0][0]
+            continue
+        positions[name] = state_size + len(pointers) - 1
+        indices += [i for i, _ in pairs]
+        weights += [w for _, w in pairs]
+        pointers.append(len(indices))
+    arrays = (np.array(pointers, dtype=np.int64), np.array(indices, dtype=np.int64), np.array(weights, dtype=float))
+    for value in arrays:
+        value.setflags(write=False)
+    return SensorReadout(state_size, positions, *arrays)

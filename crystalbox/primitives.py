@@ -83,7 +83,8 @@ class Primitives:
                 raise ConfigError(f"unknown function {name!r}; known functions: {', '.join(FUNCTIONS)}")
         for name in self.sensors:
             if not is_sensor_name(name):
-                raise ConfigError(f"sensor {name!r} must name a state component: x<i> or xdot<i>")
+                raise ConfigError(f"sensor {name!r} must name a state component (x<i>, xdot<i>) or a mean field "
+                                  "(X, Xdot, X_c<k>, Xdot_c<k>)")
         for name in self.constants:
             if not _IDENTIFIER.match(name) or keyword.iskeyword(name):
                 raise ConfigError(f"constant name {name!r} must be a Python identifier")

@@ -22,11 +22,27 @@ class CostKind(enum.StrEnum):
         Γ1 = exp(−|Ω0 − Ω1|), the de-synchronisation task.
     ``length``
         Node count of the tree as written.
+    ``one_minus_mean_r``
+        1 − ⟨r⟩, with r(t) the Kuramoto order parameter (phases from the Hilbert
+        transform) averaged over the window after ``measure.transient_fraction``: to
+        synchronise a population.
+    ``mean_r``
+        ⟨r⟩ over the same window: to de-synchronise it.
+    ``effort``
+        The control effort ⟨u²⟩, the mean of u² over the samples of the same window.
     """
 
     ABS_FREQ_DIFF = "abs_freq_diff"
     EXP_NEG_ABS_FREQ_DIFF = "exp_neg_abs_freq_diff"
     LENGTH = "length"
+    ONE_MINUS_MEAN_R = "one_minus_mean_r"
+    MEAN_R = "mean_r"
+    EFFORT = "effort"
+
+
+# Costs computed from the sampled trajectory (phases, the control along it), not from the
+# frequencies the kernel measures: an evaluator keeps the whole state for these.
+TRAJECTORY_COSTS = frozenset({CostKind.ONE_MINUS_MEAN_R, CostKind.MEAN_R, CostKind.EFFORT})
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -40,6 +56,11 @@ class Objectives:
 
     costs: tuple[CostKind, ...] = (CostKind.ABS_FREQ_DIFF, CostKind.LENGTH)
     penalty: float = 1000.0
+
+    @property
+    def needs_trajectory(self) -> bool:
+        """Whether a cost is computed from the samples of the whole state (Kuramoto, effort)."""
+        return any(kind in TRAJECTORY_COSTS for kind in self.costs)
 
 
 class ConstantOptimizer(enum.StrEnum):

@@ -214,7 +214,12 @@ def _canonical(value: object) -> object:
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         out: dict[str, object] = {"type": type(value).__name__}
         for field in sorted(dataclasses.fields(value), key=lambda f: f.name):
-            out["f." + field.name] = _canonical(getattr(value, field.name))
+            item = getattr(value, field.name)
+            # Fields added after problems were first hashed are left out at their default,
+            # so that those problems keep their hash (model.WIRE_OMIT_DEFAULT).
+            if field.metadata.get("wire_omit_default") and item == field.default:
+                continue
+            out["f." + field.name] = _canonical(item)
         return out
     if isinstance(value, enum.Enum):
         return value.value
@@ -257,9 +262,15 @@ def _rebuild(obj: object, hint: object, path: str, depth: int) -> object:
         if not isinstance(obj, dict) or obj.get("type") != hint.__name__:
             raise ProtocolError(f"{path} must be a {hint.__name__} map")
         fields = {f.name: f for f in dataclasses.fields(hint)}
-        _map(obj, path, frozenset({"type"} | {"f." + name for name in fields}))
+        optional = {"f." + name for name, field in fields.items() if field.metadata.get("wire_omit_default")}
+        present = optional & set(obj)
+        _map(obj, path, frozenset({"type"} | present | {"f." + name for name in fields} - (optional - present)))
         hints = typing.get_type_hints(hint)
-        values = {name: _rebuild(obj["f." + name], hints[name], f"{path}.{name}", depth + 1) for name in fields}
+        values = {
+            name: _rebuild(obj["f." + name], hints[name], f"{path}.{name}", depth + 1)
+            for name, field in fields.items()
+            if "f." + name in obj or not field.metadata.get("wire_omit_default")
+        }
         return hint(**values)
     if origin in (types.UnionType, typing.Union):
         options = typing.get_args(hint)

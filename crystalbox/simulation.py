@@ -22,7 +22,7 @@ import numpy as np
 from scipy.integrate import DOP853, RK45
 
 from .expression import ControlLaw, law_function
-from .model import OscillatorNetwork, sensor_index, vector_field, vector_field_coefficients
+from .model import OscillatorNetwork, sensor_readout, vector_field, vector_field_coefficients
 
 
 class IntegrationStatus(enum.Enum):
@@ -142,12 +142,14 @@ def controlled_rhs(network: OscillatorNetwork, law: ControlLaw, sensors: Sequenc
     the solver's step-size control); :func:`simulate` catches it.
     """
     coefficients = vector_field_coefficients(network)
-    size = network.size
-    positions = {name: sensor_index(name, size) for name in sensors}
-    control = law_function(law, positions)
+    readout = sensor_readout(sensors, network)
+    control = law_function(law, readout.positions)
+    with_readings = readout.reading_count > 0
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         values = y.tolist()
+        if with_readings:  # mean fields after the state, where readout.positions points
+            values += readout.readings(y).tolist()
         if not all(map(math.isfinite, values)):
             raise _Stop(IntegrationStatus.NON_FINITE)
         try:
@@ -182,7 +184,7 @@ def simulate(
     law
         The control law; it reads the state components named in ``sensors``.
     sensors
-        Sensor names, ``x<i>`` or ``xdot<i>``.
+        Sensor names: ``x<i>``, ``xdot<i>`` or mean fields (``X``, ``Xdot``, ``Xdot_c<k>``).
     settings
         Window, sampling, tolerances and work budget.
 

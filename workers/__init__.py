@@ -4,6 +4,8 @@ They import :mod:`crystalbox` only. Today this package holds the fast evaluator:
 compiled kernel (:mod:`workers.kernel`) and :class:`~workers.fast.FastEvaluator`.
 """
 
-from .fast import FastEvaluator, Program, compile_program, warm_up
+from .fast import DENSE_MAX_SIZE, FastEvaluator, NetworkArrays, Program, compile_program, network_arrays, warm_up
 
-__all__ = ["FastEvaluator", "Program", "compile_program", "warm_up"]
+__all__ = [
+    "DENSE_MAX_SIZE", "FastEvaluator", "NetworkArrays", "Program", "compile_program", "network_arrays", "warm_up",
+]

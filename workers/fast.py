@@ -28,9 +28,9 @@ from crystalbox import (
     SimulationSettings,
     vector_field_coefficients,
 )
-from crystalbox.evaluation import UNCONTROLLED, score_measurements
+from crystalbox.evaluation import UNCONTROLLED, score_measurements, score_trajectory
 from crystalbox.frequency import amplitude_window_start, transient_start
-from crystalbox.model import sensor_index
+from crystalbox.model import sensor_readout
 from crystalbox.primitives import FUNCTIONS
 
 from . import kernel
@@ -66,11 +66,96 @@ def _fold(name: str, values: list[float]) -> float:
         return math.nan
 
 
-def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Program:
+# Up to this many oscillators the coupling is the dense N × 2N product; above it the
+# uniform part plus a CSR remainder (see network_arrays), unless the remainder keeps more
+# than half of the dense entries (an index per entry makes CSR slower than dense there).
+# Measured with `python -m benchmarks.network_scaling --threshold` (global coupling,
+# medians of 7, one run): sparse/dense = 1.06-1.30 at N = 2, 1.12 at N = 4, 0.81-0.90 at
+# N = 8, 0.53 at N = 16, 0.22-0.33 at N = 32. Dense up to 4 also keeps the paper's pair
+# bit for bit what it was.
+DENSE_MAX_SIZE = 4
+
+
+@dataclass(frozen=True, slots=True)
+class NetworkArrays:
+    """The network as the kernel reads it (the arguments after the budget, in order)."""
+
+    size: int
+    linear: np.ndarray
+    alpha: np.ndarray
+    alpha_beta: np.ndarray
+    actuator: np.ndarray
+    sparse: bool
+    row_ptr: np.ndarray
+    col_idx: np.ndarray
+    values: np.ndarray
+    uniform: np.ndarray
+    sensor_ptr: np.ndarray
+    sensor_idx: np.ndarray
+    sensor_w: np.ndarray
+
+    def arguments(self) -> tuple:
+        return (self.size, self.linear, self.alpha, self.alpha_beta, self.actuator, self.sparse, self.row_ptr,
+                self.col_idx, self.values, self.uniform, self.sensor_ptr, self.sensor_idx, self.sensor_w)
+
+    @property
+    def nonzeros(self) -> int:
+        """Coupling entries the kernel multiplies per right-hand side."""
+        return int(self.linear.size if not self.sparse else self.values.size)
+
+
+def _uniform_part(block: np.ndarray) -> float:
+    """The most common off-diagonal value of a square block (0 if there is no majority).
+
+    Global coupling is that value everywhere off the diagonal, hierarchical coupling
+    mostly: taking it out as ``value · Σ_j y_j`` leaves a remainder that is sparse.
+    """
+    size = len(block)
+    if size < 3:
+        return 0.0
+    off = block[~np.eye(size, dtype=bool)]
+    values, counts = np.unique(off, return_counts=True)
+    best = int(np.argmax(counts))
+    return float(values[best]) if counts[best] * 2 > off.size else 0.0
+
+
+def network_arrays(network: OscillatorNetwork, sensors: Sequence[str], *, dense_max_size: int = DENSE_MAX_SIZE
+                   ) -> NetworkArrays:
+    """Arrays for the kernel: the coupling as a dense product (N <= ``dense_max_size``, or a
+    remainder that is not sparse) or as uniform part + CSR remainder, and the mean-field
+    sensors as CSR read-out rows."""
+    coefficients = vector_field_coefficients(network)
+    size = network.size
+    readout = sensor_readout(sensors, network)
+    linear = coefficients.linear
+    uniform = np.array([_uniform_part(linear[:, :size]), _uniform_part(linear[:, size:])])
+    remainder = linear - np.repeat(uniform, size)[None, :]
+    rows, cols = np.nonzero(remainder)
+    sparse = size > dense_max_size and 2 * len(rows) <= linear.size
+    if sparse:
+        row_ptr = np.searchsorted(rows, np.arange(size + 1)).astype(np.int64)
+        col_idx = cols.astype(np.int64)
+        values = remainder[rows, cols].copy()
+        linear = np.zeros((0, 0))
+    else:
+        uniform = np.zeros(2)
+        row_ptr = np.zeros(size + 1, dtype=np.int64)
+        col_idx = np.zeros(0, dtype=np.int64)
+        values = np.zeros(0)
+    return NetworkArrays(
+        size=size, linear=linear, alpha=coefficients.alpha, alpha_beta=coefficients.alpha_beta,
+        actuator=coefficients.actuator, sparse=sparse, row_ptr=row_ptr, col_idx=col_idx, values=values,
+        uniform=uniform, sensor_ptr=np.ascontiguousarray(readout.pointers),
+        sensor_idx=np.ascontiguousarray(readout.indices), sensor_w=np.ascontiguousarray(readout.weights),
+    )
+
+
+def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int], state_size: int | None = None) -> Program:
     """Translate a law's tokens into a kernel program (no code generation, no eval).
 
     Subtrees without sensors (``exp(exp(k) + cos(k))``) are folded into one constant,
-    so the kernel does not recompute them at every right-hand-side call.
+    so the kernel does not recompute them at every right-hand-side call. Positions at or
+    beyond ``state_size`` (2N) are mean-field readings (``SensorReadout.positions``).
     """
     values = law.constant_values
     constants: list[float] = []
@@ -96,7 +181,11 @@ def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Pro
                 args += child_args
             stack.append((None, ops + [kernel.OPCODES[token]], args + [0]))
         else:
-            stack.append((None, [kernel.OP_SENSOR], [sensor_positions[token]]))
+            position = sensor_positions[token]
+            if state_size is not None and position >= state_size:
+                stack.append((None, [kernel.OP_READING], [position - state_size]))
+            else:
+                stack.append((None, [kernel.OP_SENSOR], [position]))
     ((value, ops, args),) = stack
     if value is not None:  # a constant law
         ops, args = [kernel.OP_CONST], [len(constants)]
@@ -118,15 +207,16 @@ class FastEvaluator:
         settings the window, samples and work budget.
     flag_quenching
         Compare amplitudes with the uncontrolled system's (integrated once, here).
+    dense_max_size
+        Networks up to this size use the dense coupling product, larger ones the sparse
+        form (:func:`network_arrays`); tests and benchmarks set it to compare the two.
     """
 
-    def __init__(self, problem: Problem, *, flag_quenching: bool = True) -> None:
+    def __init__(self, problem: Problem, *, flag_quenching: bool = True, dense_max_size: int = DENSE_MAX_SIZE) -> None:
         self.problem = problem
         network = problem.network
-        coefficients = vector_field_coefficients(network)
-        self._network_arrays = (
-            network.size, coefficients.linear, coefficients.alpha, coefficients.alpha_beta, coefficients.actuator,
-        )
+        self.arrays = network_arrays(network, problem.primitives.sensors, dense_max_size=dense_max_size)
+        self._network_arrays = self.arrays.arguments()
         simulation = problem.simulation
         self._t_samples = simulation.sample_times()
         self._y0 = network.initial_state()
@@ -142,10 +232,11 @@ class FastEvaluator:
             measure.amplitude_threshold,
             amplitude_window_start(n_samples, measure.amplitude_window_fraction),
         )
-        self._positions = {name: sensor_index(name, network.size) for name in problem.primitives.sensors}
+        self._positions = sensor_readout(problem.primitives.sensors, network).positions
+        self._state_size = 2 * network.size
         self._uncontrolled: np.ndarray | None = None
         if flag_quenching:
-            (reference,) = self._run([compile_program(UNCONTROLLED, self._positions)])
+            (reference,) = self._run([compile_program(UNCONTROLLED, self._positions, self._state_size)])
             if reference[0] == kernel.SUCCESS:
                 self._uncontrolled = reference[3]
             else:
@@ -189,8 +280,15 @@ class FastEvaluator:
         return self.evaluate_many([law])[0]
 
     def evaluate_many(self, laws: Sequence[ControlLaw]) -> list[Evaluation]:
-        """Score many laws in one kernel call."""
-        results = self._run([compile_program(law, self._positions) for law in laws])
+        """Score many laws in one kernel call.
+
+        A problem with trajectory costs (Kuramoto r, effort) is integrated law by law
+        with the whole state sampled, then scored as the reference scores its samples
+        (:func:`crystalbox.evaluation.score_trajectory`).
+        """
+        if self.problem.objectives.needs_trajectory:
+            return [score_trajectory(self.problem, law, self.trajectory(law), self._uncontrolled) for law in laws]
+        results = self._run([compile_program(law, self._positions, self._state_size) for law in laws])
         return [self._score(law, result) for law, result in zip(laws, results, strict=True)]
 
     def trajectory(self, law: ControlLaw) -> Trajectory:
@@ -206,7 +304,7 @@ class FastEvaluator:
             not reached are NaN, and ``t_reached`` is the last sample time reached (the
             kernel does not report the exact time of the failing step).
         """
-        program = compile_program(law, self._positions)
+        program = compile_program(law, self._positions, self._state_size)
         size = self.problem.network.size
         states = np.empty((len(self._t_samples), 2 * size))
         code, steps, rhs_calls = kernel.integrate(

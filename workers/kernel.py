@@ -12,6 +12,12 @@ Integrator
     error norm scaled by ``atol + max(|y|, |y_new|) rtol``, safety 0.9, factors in
     [0.2, 10], no growth right after a rejection, Hairer's initial step). Samples come
     from Shampine's quartic dense output (Math. Comp. 46, 1986), as scipy's.
+Networks
+    The coupling is either the dense N × 2N product (small N) or, for large N, a uniform
+    part ``a_x Σ x + a_v Σ ẋ`` shared by every row plus a CSR remainder: global coupling
+    costs O(N) per call instead of O(N²), sparse topologies O(N + nnz)
+    (``workers.fast.network_arrays`` chooses). Mean-field sensors (``X``, ``Xdot_c0``)
+    are CSR read-outs of the state computed once per call (``OP_READING``).
 Measurement
     The frequency measures and amplitudes of :mod:`crystalbox.frequency`, computed on
     the samples inside the kernel; only the numbers leave it.
@@ -38,6 +44,7 @@ OP_NEG = 5
 OP_SIN = 6
 OP_COS = 7
 OP_EXP = 8
+OP_READING = 9  # push readings[arg], a mean-field sensor computed once per right-hand side
 
 OPCODES = {"add": OP_ADD, "sub": OP_SUB, "mul": OP_MUL, "neg": OP_NEG, "sin": OP_SIN, "cos": OP_COS, "exp": OP_EXP}
 
@@ -81,8 +88,8 @@ for _table in (_A, _B, _E, _P):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
-def control_value(ops, args, constants, y, stack):
-    """Run a control-law program on the state ``y``; ``stack`` is scratch space."""
+def control_value(ops, args, constants, y, readings, stack):
+    """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space."""
     top = -1
     for i in range(ops.shape[0]):
         op = ops[i]
@@ -92,6 +99,9 @@ def control_value(ops, args, constants, y, stack):
         elif op == OP_CONST:
             top += 1
             stack[top] = constants[args[i]]
+        elif op == OP_READING:
+            top += 1
+            stack[top] = readings[args[i]]
         elif op == OP_NEG:
             stack[top] = -stack[top]
         elif op == OP_SIN:
@@ -115,15 +125,42 @@ def control_value(ops, args, constants, y, stack):
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
-def _rhs(y, out, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
+def _rhs(y, out, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+         sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
     """Controlled vector field into ``out``; returns False if the control is non-finite.
+
+    Coupling: ``sparse`` False is the dense product ``linear @ y`` (N × 2N); True is
+    ``uniform[0] Σ x + uniform[1] Σ ẋ`` added to every row plus the CSR remainder
+    (``row_ptr``, ``col_idx``, ``values``), O(N + nnz) instead of O(N²). Mean-field
+    sensors are the CSR read-out ``sensor_*`` into ``readings``, before the law runs.
 
     A non-finite state is caught once per step through the error norm (see
     :func:`integrate`): checking every stage input cost a third of the kernel's time.
     """
-    u = control_value(ops, args, constants, y, stack)
+    for r in range(sensor_ptr.shape[0] - 1):
+        total = 0.0
+        for k in range(sensor_ptr[r], sensor_ptr[r + 1]):
+            total += sensor_w[k] * y[sensor_idx[k]]
+        readings[r] = total
+    u = control_value(ops, args, constants, y, readings, stack)
     if not u - u == 0.0:  # NaN or ±inf; cheaper than math.isfinite here
         return False
+    if sparse:
+        sum_x = 0.0
+        sum_v = 0.0
+        for i in range(n):
+            sum_x += y[i]
+            sum_v += y[n + i]
+        shared = uniform[0] * sum_x + uniform[1] * sum_v
+        for i in range(n):
+            x = y[i]
+            v = y[n + i]
+            acc = (alpha[i] - alpha_beta[i] * x * x) * v + actuator[i] * u + shared
+            for k in range(row_ptr[i], row_ptr[i + 1]):
+                acc += values[k] * y[col_idx[k]]
+            out[i] = v
+            out[n + i] = acc
+        return True
     for i in range(n):
         x = y[i]
         v = y[n + i]
@@ -166,7 +203,8 @@ _E1, _E3, _E4, _E5, _E6, _E7 = _E[0], _E[2], _E[3], _E[4], _E[5], _E[6]
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def integrate(
     y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
-    n, linear, alpha, alpha_beta, actuator, ops, args, constants, positions,
+    n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+    sensor_ptr, sensor_idx, sensor_w, ops, args, constants, positions,
 ):
     """Integrate one candidate; the samples of the state go into ``positions``.
 
@@ -184,6 +222,7 @@ def integrate(
     t_end = t_samples[n_samples - 1]
     span = t_end - t0
     stack = np.empty(max(ops.shape[0], 1))
+    readings = np.empty(max(sensor_ptr.shape[0] - 1, 1))
     k1 = np.empty(dim)
     k2 = np.empty(dim)
     k3 = np.empty(dim)
@@ -203,7 +242,8 @@ def integrate(
         for j in range(stored):
             positions[k, j] = math.nan
     rhs_calls = 1
-    if not _rhs(y, k1, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
+    if not _rhs(y, k1, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
         return NON_FINITE, 0, rhs_calls
 
     # Hairer's initial step (scipy's select_initial_step, error estimator order 4)
@@ -216,7 +256,8 @@ def integrate(
     for i in range(dim):
         stage[i] = y[i] + h0 * k1[i]
     rhs_calls += 1
-    if not _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack):
+    if not _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
         return NON_FINITE, 0, rhs_calls
     for i in range(dim):
         error[i] = k2[i] - k1[i]
@@ -245,27 +286,33 @@ def integrate(
             h_abs = abs(h)
             for i in range(dim):
                 stage[i] = y[i] + h * (_A21 * k1[i])
-            ok = _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+            ok = _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
             if ok:
                 for i in range(dim):
                     stage[i] = y[i] + h * (_A31 * k1[i] + _A32 * k2[i])
-                ok = _rhs(stage, k3, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+                ok = _rhs(stage, k3, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
             if ok:
                 for i in range(dim):
                     stage[i] = y[i] + h * (_A41 * k1[i] + _A42 * k2[i] + _A43 * k3[i])
-                ok = _rhs(stage, k4, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+                ok = _rhs(stage, k4, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
             if ok:
                 for i in range(dim):
                     stage[i] = y[i] + h * (_A51 * k1[i] + _A52 * k2[i] + _A53 * k3[i] + _A54 * k4[i])
-                ok = _rhs(stage, k5, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+                ok = _rhs(stage, k5, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
             if ok:
                 for i in range(dim):
                     stage[i] = y[i] + h * (_A61 * k1[i] + _A62 * k2[i] + _A63 * k3[i] + _A64 * k4[i] + _A65 * k5[i])
-                ok = _rhs(stage, k6, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+                ok = _rhs(stage, k6, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
             if ok:
                 for i in range(dim):
                     y_new[i] = y[i] + h * (_B1 * k1[i] + _B3 * k3[i] + _B4 * k4[i] + _B5 * k5[i] + _B6 * k6[i])
-                ok = _rhs(y_new, k7, n, linear, alpha, alpha_beta, actuator, ops, args, constants, stack)
+                ok = _rhs(y_new, k7, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
             rhs_calls += 6
             if not ok:
                 return NON_FINITE, steps, rhs_calls
@@ -360,7 +407,8 @@ def measure(t_samples, positions, robust, transient_start, amplitude_threshold, 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def evaluate_batch(
     y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
-    n, linear, alpha, alpha_beta, actuator,
+    n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+    sensor_ptr, sensor_idx, sensor_w,
     ops, args, program_offsets, constants, constant_offsets,
     robust, transient_start, amplitude_threshold, window_start,
     status, steps, rhs_calls, omega, amplitude,
@@ -377,7 +425,8 @@ def evaluate_batch(
         c0, c1 = constant_offsets[b], constant_offsets[b + 1]
         code, taken, calls = integrate(
             y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
-            n, linear, alpha, alpha_beta, actuator, ops[p0:p1], args[p0:p1], constants[c0:c1], positions,
+            n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+            sensor_ptr, sensor_idx, sensor_w, ops[p0:p1], args[p0:p1], constants[c0:c1], positions,
         )
         status[b] = code
         steps[b] = taken

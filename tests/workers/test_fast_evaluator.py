@@ -58,7 +58,8 @@ def test_program_interpreter_computes_what_the_law_says(tokens, state, k):
         expected = law_function(law, POSITIONS)(state)
     except OverflowError:
         expected = math.inf  # the kernel carries it as a non-finite value instead
-    got = kernel.control_value(program.ops, program.args, program.constants, np.array(state), np.empty(len(law.tokens)))
+    got = kernel.control_value(program.ops, program.args, program.constants, np.array(state), np.empty(1),
+                                np.empty(len(law.tokens)))
     if math.isfinite(expected) and abs(expected) < 1e300:
         assert got == pytest.approx(expected, rel=1e-14, abs=1e-300)
     else:
