@@ -22,6 +22,8 @@ checks of critical values, and the report and service for a whole front.
   the same with AUTO-07p.
 * :func:`floquet` — multipliers of the full system's periodic orbit by shooting;
   :func:`confirm_critical_values` — simulations just below and above critical values.
+* :func:`amplitude_equations`, :func:`compare_order_parameter` — averaging at N in closed
+  form for linear (mean-field) laws, and the predicted Kuramoto r against the simulated.
 * :func:`study_law`, :func:`write_report`, :func:`analyze_publication`, :func:`serve` —
   the analysis service.
 
@@ -45,6 +47,17 @@ from .equilibria import (
     is_synchronised,
 )
 from .floquet import FloquetResult, FloquetSettings, FloquetStatus, floquet
+from .network import (
+    AmplitudeEquations,
+    OrderParameterComparison,
+    OrderParameterPrediction,
+    OrderParameterSettings,
+    PredictionStatus,
+    amplitude_equations,
+    compare_order_parameter,
+    mean_field_law,
+    predict_order_parameter,
+)
 from .numeric import evaluate_expressions
 from .overrides import apply_overrides, override_names
 from .parameters import ContinuationParameter, apply_parameter, continuation_parameter, parameter_names
@@ -57,6 +70,8 @@ from .two_parameter import ContourData, contour_data, curves_of
 from .validation import PointComparison, ValidationReport, ValidationSettings, compare_point, validate
 
 __all__ = [
+    "AmplitudeEquations", "OrderParameterComparison", "OrderParameterPrediction", "OrderParameterSettings",
+    "PredictionStatus", "amplitude_equations", "compare_order_parameter", "mean_field_law", "predict_order_parameter",
     "Analysis", "ArnoldTongue", "Auto07pError", "AutoSettings", "AveragedSystem", "AveragingMethod", "Branch",
     "Confirmation", "ConfirmationSettings", "ContinuationParameter", "ContinuationProblem", "ContinuationResult",
     "ContinuationSettings", "ContourData", "CriticalValue", "Curve", "EndReason", "Equilibrium", "EquilibriumSearch",

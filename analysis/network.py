@@ -164,8 +164,12 @@ def linear_gains(law: ControlLaw, problem: Problem) -> tuple[np.ndarray, np.ndar
     seconds at N = 100; the two agree (tested).
     """
     size = problem.network.size
-    expression = expand_mean_fields(to_sympy(law, substitute_constants=True), problem.network,
-                                    problem.primitives.sensors)
+    written = fold_constants(to_sympy(law, substitute_constants=True))
+    # Decide linearity on the law as written: expanding sin(X) into 100 states first takes minutes.
+    readings = tuple(sorted(written.free_symbols, key=str))  # constants are substituted: sensors only
+    if readings and not (written.is_polynomial(*readings) and sympy.Poly(written, *readings).total_degree() <= 1):
+        return None
+    expression = expand_mean_fields(written, problem.network, problem.primitives.sensors)
     expression = sympy.expand(fold_constants(expression), power_exp=False)
     sensors = set(sensor_symbols(expression))
     p = np.zeros(size)

@@ -114,11 +114,29 @@ def _equations(study: LawStudy) -> list[str]:
     return lines
 
 
+def _network_lines(study: LawStudy) -> list[str]:
+    lines = []
+    comparison = study.order_parameter
+    if comparison is not None:
+        predicted = comparison.predicted
+        lines.append(f"- averaged amplitude equations (closed form, linear law): predicted mean Kuramoto r = "
+                     f"{predicted.mean_r:.4f} ({predicted.status.code}); simulated {comparison.simulated_mean_r:.4f}"
+                     f" ({comparison.simulation_status}); difference {comparison.difference:+.4f}")
+    if study.kuramoto is not None:
+        k = study.kuramoto
+        lines.append(f"- Kuramoto order parameter after the transient: mean r = {k.window_mean(k.controlled):.4f} "
+                     f"controlled, {k.window_mean(k.uncontrolled):.4f} uncontrolled.")
+    return lines + [""]
+
+
 def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> list[str]:
     lines = [f"## Law {study.index}: `{study.infix}`", ""]
     analysis = study.analysis
     if analysis is None:
-        lines += ["The law could not be analysed:", "", *(f"- {note}" for note in study.notes), ""]
+        lines += _network_lines(study) if study.order_parameter is not None or study.kuramoto is not None else []
+        lines += ["Notes:" if lines else "The law could not be analysed:", "", *(f"- {note}" for note in study.notes), ""]
+        for key, path in figures.items():
+            lines += [f"![{key}]({path.relative_to(directory).as_posix()})", ""]
         return lines
     prepared = analysis.prepared
     lines += [
@@ -252,7 +270,7 @@ def write_report(
                   f"*Arnold tongue: observed |ΔΩ| of the uncontrolled pair over detuning and coupling; white: "
                   f"|ΔΩ| ≤ {TONGUE_THRESHOLD:g}; dashed: Adler's |Δω| = c.*", ""]
     for study in studies:
-        figures = _figures(study, directory) if study.analysis is not None else {}
+        figures = _figures(study, directory)
         written.extend(figures.values())
         lines += _law_section(study, figures, directory)
     path = directory / "report.md"
@@ -293,6 +311,14 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
     record["continuation"] = [r.to_json() for r in (study.law_continuation, study.coupling_continuation)
                               if r is not None]
     record["curves"] = [c.to_json() for c in study.curves]
+    if study.order_parameter is not None:
+        comparison = study.order_parameter
+        record["order_parameter"] = {
+            "predicted_mean_r": _number(comparison.predicted.mean_r),
+            "prediction_status": comparison.predicted.status.code,
+            "simulated_mean_r": _number(comparison.simulated_mean_r),
+            "simulation_status": comparison.simulation_status,
+        }
     record["critical_values"] = [p.to_json() for p in study.critical]
     if study.floquet is not None:
         f = study.floquet

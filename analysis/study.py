@@ -17,6 +17,9 @@ For every law of a front, :func:`study_law` runs, in order:
    parameters (an independent stability verdict);
 8. the Kuramoto order parameter r(t) of the controlled and the uncontrolled system.
 
+A network of more than a few oscillators gets, instead of 1–7, the closed-form averaged
+amplitude equations of a linear law and their predicted r against the simulated one.
+
 Simulations go through injected callables (the command passes the compiled kernel or the
 worker pool), so this module stays pure: results in, results out, progress through a
 callback. A stage that fails for a law (an expression the averaging cannot treat, say)
@@ -50,6 +53,7 @@ from .confirmation import (
 )
 from .continuation import ContinuationProblem, ContinuationSettings, continuation
 from .floquet import FloquetResult, FloquetSettings, floquet
+from .network import OrderParameterComparison, compare_order_parameter
 from .parameters import GAIN, apply_parameter, continuation_parameters
 from .two_parameter import ContourData, contour_data, curves_of
 
@@ -94,6 +98,10 @@ class StudySettings:
         Offsets and threshold of the direct-simulation checks; None skips them.
     floquet
         Settings of the shooting; None skips it.
+    symbolic_size_limit
+        Networks with more oscillators get the closed-form amplitude equations of
+        :mod:`analysis.network` and their predicted r instead (symbolic averaging of
+        N = 10 takes minutes).
     """
 
     continuation: ContinuationSettings = ContinuationSettings()
@@ -108,6 +116,7 @@ class StudySettings:
     two_parameter: bool = True
     confirmation: ConfirmationSettings | None = ConfirmationSettings()
     floquet: FloquetSettings | None = FloquetSettings()
+    symbolic_size_limit: int = 4
 
     def __post_init__(self) -> None:
         if not (self.law_parameter_span > 0 and self.law_parameter_floor > 0):
@@ -188,6 +197,7 @@ class LawStudy:
     critical: tuple[CriticalPoint, ...] = ()
     floquet: FloquetResult | None = None
     kuramoto: KuramotoTrace | None = None
+    order_parameter: OrderParameterComparison | None = None
     notes: tuple[str, ...] = ()
     seconds: float = 0.0
 
@@ -342,6 +352,9 @@ def study_law(
             logger.warning("law %d (%s): %s failed: %s", index, infix, what, error)
             return None
 
+    if problem.network.size > settings.symbolic_size_limit:
+        return _study_network(problem, law, index, nominal, parameter, trajectory, stage, notes, started)
+
     analysis = stage("simplification, averaging and equilibria", lambda: analyze(problem, law))
     result = LawStudy(index=index, law=law, analysis=analysis, law_parameter=parameter, nominal=nominal)
     if analysis is None:
@@ -456,6 +469,32 @@ def study_law(
         notes=tuple(notes),
         seconds=time.perf_counter() - started,
     )
+
+
+def _study_network(problem: Problem, law: ControlLaw, index: int, nominal: dict[str, float], parameter: str,
+                   trajectory: TrajectoryFunction | None, stage: Callable, notes: list[str],
+                   started: float) -> LawStudy:
+    """A large network: the closed-form amplitude equations and their r against the simulation.
+
+    Symbolic averaging, continuation and shooting grow steeply with N; for a law linear
+    in the sensors (mean-field feedback) :mod:`analysis.network` has the averaged
+    equations in closed form, and the prediction checked is the Kuramoto order parameter.
+    """
+    notes.append(
+        f"{problem.network.size} oscillators: continuation, the (c, k) plane and the Floquet shooting are done for "
+        "small networks only; a law linear in the sensors gets the closed-form averaged amplitude equations "
+        "and their predicted Kuramoto r"
+    )
+    function = None if trajectory is None else (lambda candidate: trajectory(problem, candidate))
+    comparison = stage("closed-form averaged amplitude equations and the predicted Kuramoto r",
+                       lambda: compare_order_parameter(problem, law, trajectory_function=function))
+    kuramoto = None
+    if trajectory is not None:
+        kuramoto = stage("Kuramoto order parameter, controlled and uncontrolled",
+                         lambda: _kuramoto(problem, law, trajectory))
+    return LawStudy(index=index, law=law, analysis=None, law_parameter=parameter, nominal=nominal,
+                    order_parameter=comparison, kuramoto=kuramoto, notes=tuple(notes),
+                    seconds=time.perf_counter() - started)
 
 
 def _set_up(problem: Problem, law: ControlLaw, names: tuple[str, ...], notes: list[str]):

@@ -4,6 +4,7 @@ and direct simulations, the report's files, the /analysis record."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
 import matplotlib.image
 import numpy as np
@@ -92,3 +93,19 @@ def test_bifurcation_figure_has_labelled_axes_and_a_legend(desync_k):
     assert all(a.get_xlabel() == "$k$" for a in axes)
     labels = [t.get_text() for t in axes[0].get_legend().get_texts()]
     assert "c = 0.022" in labels and "stable" in labels and "unstable" in labels and "fold" in labels
+
+
+def test_a_large_network_gets_the_closed_form_prediction_of_r(tmp_path):
+    from crystalbox import load_config
+
+    problem = load_config(Path(__file__).resolve().parents[2] / "examples" / "network-global-100.toml").problem
+    feedback = parse_infix("k*Xdot", problem.primitives, {"k": -0.2})
+    study = study_law(problem, feedback, trajectory=lambda p, l: FastEvaluator(p, flag_quenching=False).trajectory(l))
+    assert study.analysis is None and study.order_parameter is not None
+    comparison = study.order_parameter
+    assert comparison.predicted.status.ok and comparison.simulated_mean_r < 0.3
+    assert abs(comparison.difference) < 0.02  # 0.094 predicted against 0.089 simulated at k = -0.2
+    nonlinear = study_law(problem, parse_infix("sin(X)", problem.primitives), StudySettings())
+    assert nonlinear.order_parameter is None and any("linear law" in note for note in nonlinear.notes)
+    text = write_report(tmp_path, problem, [study, nonlinear], title="network").path.read_text(encoding="utf-8")
+    assert "predicted mean Kuramoto r" in text and "linear law" in text
