@@ -347,6 +347,12 @@ def _analyze_command(args: argparse.Namespace) -> int:
     if not (args.law and args.problem):
         raise ConfigError("analyze needs RUN.mcap, or --law and --problem")
     problem, law = _law_and_problem(args)
+    limit = StudySettings().symbolic_size_limit
+    if problem.network.size > limit and not args.report:
+        # Symbolic averaging takes minutes at N = 10 and does not finish at N = 100.
+        raise ConfigError(f"{problem.network.size} oscillators: the averaged equations, equilibria and continuation "
+                          f"are derived for networks of at most {limit}; use --report DIR, which gives a linear "
+                          "law's closed-form amplitude equations and its predicted Kuramoto r")
     if args.continue_in:
         if args.range is None:
             raise ConfigError("--continue needs --range LOW:HIGH")

@@ -112,3 +112,10 @@ def test_online_service_analyses_a_republished_front(finished_run, tmp_path):
     assert not (tmp_path / "elsewhere").exists()
     (record,) = _analysis_records(run_dir / "analysis.mcap")
     assert record["source"] == "replay" and record["run_id"] == read_run_log(run_dir / "run.mcap").run_id
+
+
+def test_single_law_analysis_of_a_large_network_says_what_to_use(capsys):
+    preset = str(ROOT / "examples" / "network-global-100.toml")
+    assert main(["analyze", "--law", "k*Xdot", "--problem", preset]) == 2
+    error = capsys.readouterr().err.strip()
+    assert "\n" not in error and "--report" in error and "100 oscillators" in error
