@@ -133,8 +133,10 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
     lines = [f"## Law {study.index}: `{study.infix}`", ""]
     analysis = study.analysis
     if analysis is None:
-        lines += _network_lines(study) if study.order_parameter is not None or study.kuramoto is not None else []
-        lines += ["Notes:" if lines else "The law could not be analysed:", "", *(f"- {note}" for note in study.notes), ""]
+        network = _network_lines(study) if study.order_parameter is not None or study.kuramoto is not None else []
+        lines += network
+        lines += ["Notes:" if network else "The law could not be analysed:", "", *(f"- {note}" for note in study.notes),
+                  ""]
         for key, path in figures.items():
             lines += [f"![{key}]({path.relative_to(directory).as_posix()})", ""]
         return lines

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from crystalbox import CrystalboxError
 from crystalbox.bus import Bus
 from crystalbox.problem import ConstantFit
 from crystalbox.dispatch import serve_fronts
@@ -135,8 +136,12 @@ def analyze_publication(
         say("Arnold tongue of the uncontrolled system")
         detuning = abs(problem.network.omega[1] - problem.network.omega[0])
         reach = max(3.0 * detuning, 2.0 * problem.network.c2, 0.02)
-        tongue = arnold_tongue(problem, evaluate, np.linspace(-reach, reach, settings.tongue_detunings),
-                               np.linspace(0.0, max(2.0 * problem.network.c2, reach), settings.tongue_couplings))
+        try:
+            tongue = arnold_tongue(problem, evaluate, np.linspace(-reach, reach, settings.tongue_detunings),
+                                   np.linspace(0.0, max(2.0 * problem.network.c2, reach), settings.tongue_couplings))
+        except (CrystalboxError, ValueError) as error:  # the laws' studies are written without it
+            say(f"Arnold tongue skipped: {error}")
+            logger.warning("Arnold tongue skipped: %s", error)
     report = write_report(directory, problem, studies, title=f"Analysis of the final front of run {publication.run_id}",
                           tongue=tongue)
     if log_path is None:

@@ -23,6 +23,7 @@ Sub-commands
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
@@ -298,17 +299,24 @@ def _pair_evaluator(connect: str | None, namespace: str):
         for i, (problem, _) in enumerate(pairs):
             groups.setdefault(problem, []).append(i)
         results: list[Evaluation | None] = [None] * len(pairs)
-        for problem, indices in groups.items():
-            laws = [pairs[i][1] for i in indices]
-            if connect:
-                with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace) as dispatcher:
-                    evaluations = dispatcher.evaluate(laws)
-            else:
-                evaluations = FastEvaluator(problem).evaluate_many(laws)
-            for i, evaluation in zip(indices, evaluations, strict=True):
-                results[i] = evaluation
+        with contextlib.ExitStack() as stack:
+            bus = stack.enter_context(Bus.client(connect)) if connect else None
+            for problem, indices in groups.items():
+                laws = [pairs[i][1] for i in indices]
+                if bus is not None:
+                    # A deadline: with no worker connected the analysis notes the failure instead of waiting.
+                    with Dispatcher(bus, problem, namespace=namespace) as dispatcher:
+                        evaluations = dispatcher.evaluate(laws, timeout=ANALYSIS_DISPATCH_TIMEOUT)
+                else:
+                    evaluations = FastEvaluator(problem).evaluate_many(laws)
+                for i, evaluation in zip(indices, evaluations, strict=True):
+                    results[i] = evaluation
         return results
     return evaluate_pairs
+
+
+#: Seconds the analysis waits for the workers to return one problem's simulations.
+ANALYSIS_DISPATCH_TIMEOUT = 300.0
 
 
 def _trajectory(problem: Problem, law):
@@ -335,7 +343,7 @@ def _analyze_command(args: argparse.Namespace) -> int:
         warm_up()
         result = analyze_publication(publication, directory, settings=_service_settings(args),
                                      evaluate=_pair_evaluator(args.connect, args.namespace), trajectory=_trajectory,
-                                     progress=_say, log_path=directory.parent / ANALYSIS_LOG_NAME)
+                                     progress=_say, log_path=Path(args.run_log).parent / ANALYSIS_LOG_NAME)
         if args.json:
             print(json.dumps({"report": str(result.report.path), "log": str(result.log),
                               "laws": [analysis_record(s, run_id=result.run_id, source="cli", report=result.report.path)
@@ -404,7 +412,8 @@ def _analysis_service_command(args: argparse.Namespace) -> int:
             evaluate = _pair_evaluator(args.connect if args.on_workers else None, args.namespace)
             analyze_publication(publication, directory, settings=settings, evaluate=evaluate,
                                 trajectory=_trajectory, progress=_say)
-        except CrystalboxError as error:  # a bad front must not end the service
+        except Exception as error:  # the service outlives a front it cannot analyse
+            logging.getLogger(__name__).exception("front of run %s not analysed", publication.run_id)
             _say(f"front of run {publication.run_id} not analysed: {error}")
 
     with Bus.client(args.connect) as bus:
@@ -584,7 +593,8 @@ def _start_analysis_service(listen: str, laws: int) -> subprocess.Popen:
 
 def _finish_analysis(service: subprocess.Popen, result, laws: int) -> None:
     """Wait for the service to analyse the published front; if nobody took it, analyse the log here."""
-    if result.receipts:
+    # Receiver names end in <host>-<pid>-<random>: only our own child's receipt means it has the front.
+    if any(f"-{service.pid}-" in receipt.receiver for receipt in result.receipts):
         _say(f"the analysis service is analysing the front ({len(result.front)} laws)")
         try:
             status = service.wait()
