@@ -281,7 +281,7 @@ def write_report(
 
 
 def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path | None) -> dict:
-    """The ``/analysis`` log record of one law (schema in :mod:`crystalbox.runlog`)."""
+    """The ``/analysis`` log record of one law (schema in :mod:`crystalbox.io.runlog`)."""
     analysis = study.analysis
     record: dict = {
         "run_id": run_id,

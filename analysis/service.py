@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from crystalbox import CrystalboxError
-from crystalbox.bus import Bus
+from crystalbox.io.bus import Bus
 from crystalbox.problem import ConstantFit
-from crystalbox.dispatch import serve_fronts
-from crystalbox.protocol import FrontPublication
-from crystalbox.runlog import ANALYSIS_LOG_NAME, AnalysisLogWriter
+from crystalbox.io.dispatch import serve_fronts
+from crystalbox.io.protocol import FrontPublication
+from crystalbox.io.runlog import ANALYSIS_LOG_NAME, AnalysisLogWriter
 
 from .confirmation import Evaluator
 from .report import FrontReport, analysis_record, write_report

@@ -23,10 +23,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from crystalbox import Problem, load_config
-from crystalbox.bus import Bus, free_tcp_endpoint
+from crystalbox.io.bus import Bus, free_tcp_endpoint
 from crystalbox.corpus import random_laws
-from crystalbox.dispatch import Dispatcher, DispatchSettings
-from crystalbox.processes import stop_processes
+from crystalbox.io.dispatch import Dispatcher, DispatchSettings
+from crystalbox.io.processes import stop_processes
 
 ROOT = Path(__file__).resolve().parent.parent
 

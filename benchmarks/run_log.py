@@ -34,7 +34,7 @@ import tempfile  # noqa: E402
 
 from coordinator import run  # noqa: E402
 from crystalbox import load_config  # noqa: E402
-from crystalbox.bus import free_tcp_endpoint  # noqa: E402
+from crystalbox.io.bus import free_tcp_endpoint  # noqa: E402
 from workers.fast import fast_trajectory  # noqa: E402
 from workers.service import fast_evaluator  # noqa: E402
 

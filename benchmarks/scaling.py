@@ -28,10 +28,10 @@ import time
 from pathlib import Path
 
 from crystalbox import Problem, load_config
-from crystalbox.bus import OPEN_BUS, Bus, free_tcp_endpoint
+from crystalbox.io.bus import OPEN_BUS, Bus, free_tcp_endpoint
 from crystalbox.corpus import random_laws
-from crystalbox.dispatch import Dispatcher, DispatchSettings
-from crystalbox.processes import stop_processes
+from crystalbox.io.dispatch import Dispatcher, DispatchSettings
+from crystalbox.io.processes import stop_processes
 from workers.service import SLEEP_PER_LAW
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -8,7 +8,7 @@
     json.dumps(replay_json(log))
     publish_replay(log, "tcp/127.0.0.1:7447")  # the final front on the bus, as if the run had just ended
 
-The file is read front to back with MCAP's stream reader (:func:`crystalbox.runlog.read_log`),
+The file is read front to back with MCAP's stream reader (:func:`crystalbox.io.runlog.read_log`),
 which needs neither the summary nor the footer: a killed run's log is read up to its last
 complete record, and only generations whose ``/generation`` message was written count
 (the evaluations of a generation in progress are dropped). ``analysis.mcap`` beside the
@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Any
 
 from crystalbox import ControlLaw, Evaluation, GPSettings, Problem, law_from_wire
-from crystalbox.bus import Bus
-from crystalbox.dispatch import publish_front
+from crystalbox.io.bus import Bus
+from crystalbox.io.dispatch import publish_front
 from crystalbox.errors import CrystalboxError
-from crystalbox.protocol import FrontPublication, FrontReceipt, FrontSource, problem_from_wire, problem_hash
-from crystalbox.runlog import (
+from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, problem_from_wire, problem_hash
+from crystalbox.io.runlog import (
     LoggedMessage,
     LogKind,
     RunLogError,
@@ -306,7 +306,7 @@ def publish_replay(log: RunLog, connect: str, *, namespace: str = "", timeout: f
     ------
     RunLogError
         As :func:`front_publication`.
-    crystalbox.bus.BusConnectError
+    crystalbox.io.bus.BusConnectError
         If no session of the router opens within ``connect_timeout``.
     """
     publication = front_publication(log)

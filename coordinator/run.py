@@ -7,7 +7,7 @@
 The run hosts a Zenoh router (``tcp/127.0.0.1:7447`` or ``listen``), starts ``workers``
 processes of ``python -m workers.service --connect <endpoint>`` (none with
 ``no_workers=True``: remote workers connect to the endpoint instead), and evaluates each
-generation's new laws through :class:`~crystalbox.dispatch.Dispatcher` behind the run's
+generation's new laws through :class:`~crystalbox.io.dispatch.Dispatcher` behind the run's
 :class:`~coordinator.cache.EvaluationCache`. ``workers=0`` evaluates in this process
 with ``local_evaluator(problem)`` instead (no bus), the same function the workers run.
 Worker processes are stopped in a ``finally``: at the end, on Ctrl-C and on errors.
@@ -24,7 +24,7 @@ As the search ends, with ``trajectory_function`` given, each final-front law's x
 ẋ(t) and r(t) go to ``/trajectory`` (computed here, in the coordinator process, by the
 injected function: the coordinator does not import the workers); dispatcher events go
 to ``/worker`` as they happen. A run over the bus then publishes its final front on
-``crystalbox/front`` (:func:`crystalbox.dispatch.publish_front`) before the router closes,
+``crystalbox/front`` (:func:`crystalbox.io.dispatch.publish_front`) before the router closes,
 so that a running analysis service picks it up.
 """
 
@@ -44,12 +44,12 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from crystalbox import ControlLaw, CostKind, Evaluation, Problem, ProblemConfig
-from crystalbox.bus import DEFAULT_ROUTER_ENDPOINT, Bus
+from crystalbox.io.bus import DEFAULT_ROUTER_ENDPOINT, Bus
 from crystalbox.config import search_problem
-from crystalbox.dispatch import Dispatcher, DispatchSettings, WorkerEvent, publish_front
+from crystalbox.io.dispatch import Dispatcher, DispatchSettings, WorkerEvent, publish_front
 from crystalbox.errors import CrystalboxError
-from crystalbox.processes import stop_processes
-from crystalbox.protocol import FrontPublication, FrontReceipt, FrontSource, problem_hash
+from crystalbox.io.processes import stop_processes
+from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, problem_hash
 
 from .cache import CacheStats, EvaluationCache
 from .evolution import Evolution, Scored
@@ -217,7 +217,7 @@ def run(config: ProblemConfig, *, out_dir: str | Path, workers: int | None = Non
         Write ``run.mcap`` (False: none, for measuring the logging overhead).
     publish
         A run over the bus publishes its final front on ``crystalbox/front`` as it ends
-        (a :class:`~crystalbox.protocol.FrontPublication`; the analysis service takes it).
+        (a :class:`~crystalbox.io.protocol.FrontPublication`; the analysis service takes it).
 
     Returns
     -------

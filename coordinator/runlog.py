@@ -1,7 +1,7 @@
 """The run log ``run.mcap``: the coordinator's records and its writer.
 
 The channels, their JSON Schemas and the generic MCAP writer and reader are shared with
-the analysis service and live in :mod:`crystalbox.runlog`; this module builds the
+the analysis service and live in :mod:`crystalbox.io.runlog`; this module builds the
 coordinator's records (pure functions, shared with :mod:`coordinator.replay`) and
 :class:`RunLogWriter`. ``docs/log-format.md`` describes every field::
 
@@ -36,12 +36,12 @@ from typing import Any, Protocol
 import numpy as np
 
 from crystalbox import ControlLaw, Evaluation, Problem, ProblemConfig, law_from_wire, law_to_wire, to_infix
-from crystalbox.dispatch import WorkerEvent
+from crystalbox.io.dispatch import WorkerEvent
 from crystalbox.expression import TreeLimits
 from crystalbox.frequency import kuramoto_order_parameter
 from crystalbox.simulation import IntegrationStatus
-from crystalbox.protocol import problem_hash, problem_to_wire
-from crystalbox.runlog import CHUNK_SIZE, LOG_FORMAT_VERSION, LogKind, LogWriter, from_number, number, schemas
+from crystalbox.io.protocol import problem_hash, problem_to_wire
+from crystalbox.io.runlog import CHUNK_SIZE, LOG_FORMAT_VERSION, LogKind, LogWriter, from_number, number, schemas
 
 from .evolution import EvolutionSnapshot, Scored
 from .front import front_records
@@ -53,7 +53,7 @@ PACKAGES = ("crystalbox", "deap", "numpy", "scipy", "numba", "sympy", "eclipse-z
 # holds laws beyond the problem's tree limits too (penalised, never sent).
 LOG_LIMITS = TreeLimits(max_nodes=10**9, max_height=10**6, max_bytes=10**12)
 
-SCHEMAS = schemas(LogKind.RUN)  # by topic, as stored in run.mcap (crystalbox.runlog.CHANNELS)
+SCHEMAS = schemas(LogKind.RUN)  # by topic, as stored in run.mcap (crystalbox.io.runlog.CHANNELS)
 
 # ------------------------------------------------------------------------------ codecs
 

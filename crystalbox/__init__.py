@@ -1,47 +1,63 @@
 """crystalbox: explainable machine-learning control.
 
-The shared kernel of the coordinator, the workers and the analysis service: the problem
-model, the reference simulation and frequency measures, the primitive set and the tree
-codec, and the configuration. Services import this package, never each other.
+The shared kernel of the coordinator, the workers and the analysis service, in two layers:
+
+- the science core, the modules directly in this package: the problem model
+  (``model``, ``topology``, ``problem``), the primitive registry and the control-law codec
+  (``primitives``, ``expression``, ``corpus``), the reference simulation and frequency
+  measures (``simulation``, ``frequency``, ``evaluation``), the record codec (``records``)
+  and the configuration (``config``). It needs numpy, scipy, sympy, deap and msgpack, and
+  never zenoh, numba, mcap or matplotlib;
+- the transport and log layer, :mod:`crystalbox.io`: the bus, its messages and the
+  dispatcher, the MCAP run log, child processes.
+
+:mod:`crystalbox.cli` is the command line, the one place that imports the services.
+Services import this package, never each other. ``docs/architecture.md`` has the rules
+and ``tests/test_architecture.py`` enforces them.
+
+The public names below are loaded on first use (SPEC 1 lazy loading), so that
+``import crystalbox`` and ``crystalbox --help`` stay fast.
 """
 
-from importlib.metadata import PackageNotFoundError, version
+import importlib
 
-from .config import GPSettings, ProblemConfig, load_config, parse_config
-from .errors import ConfigError, CrystalboxError, ExpressionError, ProtocolError
-from .evaluation import Evaluation, evaluate, score_trajectory, uncontrolled_amplitudes
-from .expression import (
-    ControlLaw,
-    TreeLimits,
-    decode_law,
-    encode_law,
-    law_from_deap,
-    law_from_wire,
-    law_to_deap,
-    law_to_wire,
-    make_law,
-    parse_infix,
-    simplified,
-    to_infix,
-    to_sympy,
-)
-from .frequency import FrequencyMeasure, MeasureSettings, kuramoto_order_parameter, observed_frequencies
-from .model import OscillatorNetwork, vector_field, vector_field_coefficients
-from .primitives import Primitives, deap_primitive_set
-from .problem import CostKind, Objectives, Problem
-from .simulation import IntegrationStatus, KernelSettings, SimulationSettings, Trajectory, simulate
+#: Public name -> the core module that defines it.
+_EXPORTS = {
+    "GPSettings": "config", "ProblemConfig": "config", "load_config": "config", "parse_config": "config",
+    "ConfigError": "errors", "CrystalboxError": "errors", "ExpressionError": "errors", "ProtocolError": "errors",
+    "Evaluation": "evaluation", "evaluate": "evaluation", "score_trajectory": "evaluation",
+    "uncontrolled_amplitudes": "evaluation",
+    "ControlLaw": "expression", "TreeLimits": "expression", "decode_law": "expression", "encode_law": "expression",
+    "law_from_deap": "expression", "law_from_wire": "expression", "law_to_deap": "expression",
+    "law_to_wire": "expression", "make_law": "expression", "parse_infix": "expression", "simplified": "expression",
+    "to_infix": "expression", "to_sympy": "expression",
+    "FrequencyMeasure": "frequency", "MeasureSettings": "frequency", "kuramoto_order_parameter": "frequency",
+    "observed_frequencies": "frequency",
+    "OscillatorNetwork": "model", "vector_field": "model", "vector_field_coefficients": "model",
+    "Primitives": "primitives", "deap_primitive_set": "primitives",
+    "CostKind": "problem", "Objectives": "problem", "Problem": "problem",
+    "IntegrationStatus": "simulation", "KernelSettings": "simulation", "SimulationSettings": "simulation",
+    "Trajectory": "simulation", "simulate": "simulation",
+}
 
-try:
-    __version__ = version("crystalbox")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0+unknown"
+__all__ = sorted([*_EXPORTS, "__version__"])
 
-__all__ = [
-    "ConfigError", "ControlLaw", "CostKind", "CrystalboxError", "Evaluation", "ExpressionError",
-    "FrequencyMeasure", "GPSettings", "IntegrationStatus", "KernelSettings", "MeasureSettings", "Objectives",
-    "OscillatorNetwork", "Primitives", "Problem", "ProblemConfig", "ProtocolError", "SimulationSettings",
-    "Trajectory", "TreeLimits", "__version__", "decode_law", "deap_primitive_set", "encode_law", "evaluate",
-    "kuramoto_order_parameter", "law_from_deap", "law_from_wire", "law_to_deap", "law_to_wire", "load_config",
-    "make_law", "observed_frequencies", "parse_config", "parse_infix", "score_trajectory", "simplified",
-    "simulate", "to_infix", "to_sympy", "uncontrolled_amplitudes", "vector_field", "vector_field_coefficients",
-]
+
+def __getattr__(name: str):
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            value = version("crystalbox")
+        except PackageNotFoundError:  # running from a source tree that is not installed
+            value = "0+unknown"
+    elif name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -201,7 +201,7 @@ run_pid=$!
 pids+=("$run_pid")
 wait_for 60 "the secure router" grep -q "router listening on $endpoint (mutual TLS, user/password, access control" \
     "$work/secure.err"
-# Clients retry at least every 2 s (crystalbox.bus.CONNECT_RETRY): give the refused ones
+# Clients retry at least every 2 s (crystalbox.io.bus.CONNECT_RETRY): give the refused ones
 # a few attempts against the live router before the credentialed worker can end the run.
 sleep 4
 good=$(start_worker "$ns_w1" "$work/secure-good.log" "$endpoint" CRYSTALBOX_BUS_CONFIG="$work/worker.toml")

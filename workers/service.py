@@ -29,7 +29,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from crystalbox import Evaluation, Problem
-from crystalbox.bus import (
+from crystalbox.io.bus import (
     BUS_CONFIG_ENV,
     OPEN_BUS,
     WORKER_LEASE_MS,
@@ -42,9 +42,9 @@ from crystalbox.bus import (
 )
 from crystalbox.errors import CrystalboxError, ProtocolError
 from crystalbox.evaluation import costs_of
-from crystalbox.keys import check_worker_id, eval_key, problem_key, worker_token_key
-from crystalbox.processes import stop_processes
-from crystalbox.protocol import (
+from crystalbox.io.keys import check_worker_id, eval_key, problem_key, worker_token_key
+from crystalbox.io.processes import stop_processes
+from crystalbox.io.protocol import (
     CandidateResult,
     ErrorCode,
     ErrorReply,
@@ -210,7 +210,7 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
         Set it to end the loop; signal handlers set it too when run in the main thread.
         Set while the router is still awaited, the worker returns without serving.
     settings
-        Bus authentication (:class:`~crystalbox.bus.BusSettings`); None reads ``$CRYSTALBOX_BUS_CONFIG``.
+        Bus authentication (:class:`~crystalbox.io.bus.BusSettings`); None reads ``$CRYSTALBOX_BUS_CONFIG``.
     """
     settings = bus_settings_from_env() if settings is None else settings
     worker = check_worker_id(worker_id or default_worker_id())

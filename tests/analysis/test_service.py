@@ -14,9 +14,9 @@ import pytest
 
 from coordinator import read_run_log, run
 from crystalbox import load_config
-from crystalbox.bus import free_tcp_endpoint
+from crystalbox.io.bus import free_tcp_endpoint
 from crystalbox.cli import main
-from crystalbox.runlog import LogKind, read_log
+from crystalbox.io.runlog import LogKind, read_log
 from workers.fast import fast_trajectory
 from workers.service import fast_evaluator
 

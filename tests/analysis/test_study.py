@@ -19,7 +19,7 @@ from analysis.continuation import ContinuationProblem, continuation
 from analysis.report import analysis_record, stable_intervals, write_report
 from analysis.study import StudySettings, critical_points, locked_at, study_law
 from crystalbox import ControlLaw, Evaluation, Problem, parse_infix
-from crystalbox.runlog import check_record
+from crystalbox.io.runlog import check_record
 from workers.fast import FastEvaluator
 
 from .conftest import law

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from crystalbox import Evaluation, Problem, load_config
-from crystalbox.bus import Bus, free_tcp_endpoint
+from crystalbox.io.bus import Bus, free_tcp_endpoint
 
 ROOT = Path(__file__).resolve().parents[2]
 WORKER_START_TIMEOUT = 45.0  # a cold numba cache compiles for ~7 s; two processes share two cores

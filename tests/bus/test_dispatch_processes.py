@@ -9,7 +9,7 @@ import threading
 import pytest
 
 from crystalbox.corpus import random_laws
-from crystalbox.dispatch import Dispatcher, DispatchSettings
+from crystalbox.io.dispatch import Dispatcher, DispatchSettings
 from workers.fast import FastEvaluator
 
 WORKER_START_TIMEOUT = 45.0  # as in conftest: a cold numba cache compiles for ~7 s
@@ -58,8 +58,8 @@ def test_sigkilled_worker_mid_batch_loses_nothing(short_problem, laws, reference
                 killed.set()
 
     settings = DispatchSettings(batch_size=2, credits=2)
-    with log_event("crystalbox.dispatch", "lost") as lost, \
-            log_event("crystalbox.dispatch", "re-dispatching") as redispatch, \
+    with log_event("crystalbox.io.dispatch", "lost") as lost, \
+            log_event("crystalbox.io.dispatch", "re-dispatching") as redispatch, \
             Dispatcher(bus, short_problem, settings=settings, on_send=on_send) as dispatcher:
         assert dispatcher.wait_for_workers(2, timeout=WORKER_START_TIMEOUT), "workers did not come up"
         outcomes = dispatcher.evaluate_outcomes(laws, timeout=BATCH_TIMEOUT)
@@ -83,7 +83,7 @@ def test_no_worker_is_reported_then_a_late_worker_gets_the_batch(short_problem, 
                                                                   spawn_worker, same, log_event):
     settings = DispatchSettings(idle_warning=0.2)
     result: dict = {}
-    with log_event("crystalbox.dispatch", "no worker connected") as idle, \
+    with log_event("crystalbox.io.dispatch", "no worker connected") as idle, \
             Dispatcher(bus, short_problem, settings=settings) as dispatcher:
         def run() -> None:
             try:

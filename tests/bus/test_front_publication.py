@@ -16,10 +16,10 @@ import pytest
 
 from coordinator import Progress, front_publication, publish_replay, read_run_log, run
 from crystalbox import ProtocolError, law_to_wire, load_config, parse_infix
-from crystalbox.bus import Bus, BusConnectError, free_tcp_endpoint
-from crystalbox.dispatch import publish_front
-from crystalbox.keys import front_key
-from crystalbox.protocol import FrontPublication, FrontReceipt, FrontSource, decode_message
+from crystalbox.io.bus import Bus, BusConnectError, free_tcp_endpoint
+from crystalbox.io.dispatch import publish_front
+from crystalbox.io.keys import front_key
+from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, decode_message
 from workers.fast import fast_trajectory
 from workers.service import fast_evaluator
 
@@ -31,8 +31,8 @@ WORKER_START_TIMEOUT = 60.0
 # front key, hand each publication to the main thread, print what it decoded.
 _RECEIVER = """
 import json, queue, sys
-from crystalbox.bus import Bus
-from crystalbox.dispatch import serve_fronts
+from crystalbox.io.bus import Bus
+from crystalbox.io.dispatch import serve_fronts
 from crystalbox.expression import to_infix
 
 connect, name = sys.argv[1], sys.argv[2]

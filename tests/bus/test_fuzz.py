@@ -15,12 +15,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from crystalbox.bus import Bus
+from crystalbox.io.bus import Bus
 from crystalbox.corpus import random_laws
-from crystalbox.dispatch import Dispatcher, DispatchSettings
+from crystalbox.io.dispatch import Dispatcher, DispatchSettings
 from crystalbox.expression import law_to_wire
-from crystalbox.keys import eval_key, problem_key, worker_token_key
-from crystalbox.protocol import (
+from crystalbox.io.keys import eval_key, problem_key, worker_token_key
+from crystalbox.io.protocol import (
     MAX_MESSAGE_BYTES,
     Candidate,
     CandidateResult,

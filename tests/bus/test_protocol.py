@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crystalbox import ControlLaw, Evaluation, ProtocolError, parse_infix
-from crystalbox.keys import (
+from crystalbox.io.keys import (
     check_namespace,
     eval_key,
     problem_key,
@@ -19,7 +19,7 @@ from crystalbox.keys import (
     worker_token_key,
     workers_selector,
 )
-from crystalbox.protocol import (
+from crystalbox.io.protocol import (
     MAX_MESSAGE_BYTES,
     Candidate,
     CandidateResult,

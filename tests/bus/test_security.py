@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from crystalbox.bus import (
+from crystalbox.io.bus import (
     BUS_CONFIG_ENV,
     Bus,
     BusConfigError,
@@ -30,9 +30,9 @@ from crystalbox.bus import (
     parse_endpoint,
 )
 from crystalbox.corpus import random_laws
-from crystalbox.dispatch import Dispatcher
-from crystalbox.keys import eval_key, workers_selector
-from crystalbox.protocol import Candidate, EvaluationRequest, EvaluationResult, decode_message, problem_hash
+from crystalbox.io.dispatch import Dispatcher
+from crystalbox.io.keys import eval_key, workers_selector
+from crystalbox.io.protocol import Candidate, EvaluationRequest, EvaluationResult, decode_message, problem_hash
 
 ROOT = Path(__file__).resolve().parents[2]
 JOIN_TIMEOUT = 60.0  # a noop worker joins within seconds; with two shared cores under load, tens of seconds
@@ -195,7 +195,7 @@ def test_router_warns_on_a_public_endpoint_without_tls(log_event) -> None:
     # 0.0.0.0 is not loopback: the warning must come. The port is a fresh loopback one,
     # so binding the wildcard address is brief and harmless.
     endpoint = free_tcp_endpoint().replace("127.0.0.1", "0.0.0.0")
-    with log_event("crystalbox.bus", "without TLS") as warning, log_event("crystalbox.bus", "router listening") as info:
+    with log_event("crystalbox.io.bus", "without TLS") as warning, log_event("crystalbox.io.bus", "router listening") as info:
         with Bus.router([free_tcp_endpoint(), endpoint], settings=BusSettings()):
             pass
     assert warning.event.is_set() and endpoint in warning.messages[0]
@@ -319,7 +319,7 @@ def test_zenoh_accepts_every_key_of_a_full_configuration(certs: Path, users_file
     # Zenoh 1.10 rejects unknown keys and fields on insert (``unknown field``), so building
     # these configurations checks every key against the installed schema; reading back
     # checks that the values landed where Zenoh looks for them.
-    from crystalbox.bus import client_config, router_config
+    from crystalbox.io.bus import client_config, router_config
 
     settings = load_bus_settings(write_settings(certs / "full.toml", tls={
         "ca": "ca/ca.pem", "certificate": "ca/router.pem", "private_key": "ca/router.key"},
@@ -343,7 +343,7 @@ def test_zenoh_accepts_every_key_of_a_full_configuration(certs: Path, users_file
 
 
 def test_a_client_waits_for_a_late_router_and_says_so(monkeypatch, log_event) -> None:
-    import crystalbox.bus as bus_module
+    import crystalbox.io.bus as bus_module
 
     monkeypatch.setattr(bus_module, "CONNECT_WARNING_PERIOD", 0.3)
     endpoint = free_tcp_endpoint()
@@ -352,7 +352,7 @@ def test_a_client_waits_for_a_late_router_and_says_so(monkeypatch, log_event) ->
     def open_client() -> None:
         opened["bus"] = Bus.client(endpoint, settings=BusSettings())
 
-    with log_event("crystalbox.bus", "still connecting") as waiting:
+    with log_event("crystalbox.io.bus", "still connecting") as waiting:
         thread = threading.Thread(target=open_client, daemon=True)
         thread.start()
         assert waiting.event.wait(timeout=10), "no 'still connecting' warning while the router was down"

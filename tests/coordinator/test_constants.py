@@ -9,7 +9,7 @@ import pytest
 from crystalbox import parse_config, parse_infix
 from crystalbox.config import search_problem
 from crystalbox.problem import ConstantFit, ConstantOptimizer
-from crystalbox.protocol import ProblemAnnouncement, problem_hash
+from crystalbox.io.protocol import ProblemAnnouncement, problem_hash
 from workers.constants import fit_constants, fit_many
 from workers.fast import FastEvaluator
 

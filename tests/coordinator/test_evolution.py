@@ -11,7 +11,7 @@ from coordinator import EvaluationCache, Evolution, evolve, front_json
 from coordinator.run import _search
 from crystalbox import ProblemConfig
 from crystalbox.config import search_problem
-from crystalbox.protocol import problem_hash
+from crystalbox.io.protocol import problem_hash
 from workers.service import fast_evaluator
 
 

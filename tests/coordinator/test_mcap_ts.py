@@ -21,7 +21,7 @@ import pytest
 
 from coordinator import run
 from coordinator.runlog import SCHEMAS
-from crystalbox.runlog import read_log
+from crystalbox.io.runlog import read_log
 from workers.fast import fast_trajectory
 from workers.service import fast_evaluator
 

@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 
 from coordinator import Progress, format_replay, read_run_log, run
-from crystalbox.bus import free_tcp_endpoint
+from crystalbox.io.bus import free_tcp_endpoint
 from crystalbox.config import ConstantOptimizer
-from crystalbox.dispatch import DispatchSettings
+from crystalbox.io.dispatch import DispatchSettings
 from workers.service import fast_evaluator
 
 ROOT = Path(__file__).resolve().parents[2]

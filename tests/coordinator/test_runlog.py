@@ -24,7 +24,7 @@ from coordinator.runlog import SCHEMAS, subsample_indices
 from crystalbox import cli
 from crystalbox.config import search_problem
 from crystalbox.frequency import kuramoto_order_parameter
-from crystalbox.runlog import (
+from crystalbox.io.runlog import (
     AnalysisLogWriter,
     LogKind,
     analysis_log_path,

@@ -125,7 +125,7 @@ def test_validate_compares_with_a_full_simulation():
 @pytest.mark.slow
 def test_evaluate_through_router_and_workers_prints_the_local_output(short_sync):
     """`crystalbox router`, `crystalbox worker --procs 2` and `evaluate --connect`, all real processes."""
-    from crystalbox.bus import free_tcp_endpoint
+    from crystalbox.io.bus import free_tcp_endpoint
 
     endpoint = free_tcp_endpoint()
     router = subprocess.Popen([str(CRYSTALBOX), "router", "--listen", endpoint], cwd=ROOT)

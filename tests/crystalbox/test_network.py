@@ -14,7 +14,7 @@ from crystalbox.config import search_problem
 from crystalbox.evaluation import population_measures
 from crystalbox.expression import latex_name, law_function, law_series, make_law
 from crystalbox.model import sensor_readout, sensor_weights, vector_field, vector_field_coefficients
-from crystalbox.protocol import problem_from_wire, problem_hash, problem_to_wire
+from crystalbox.io.protocol import problem_from_wire, problem_hash, problem_to_wire
 
 from ..conftest import EXAMPLES
 

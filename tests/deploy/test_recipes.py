@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from crystalbox.bus import Bus, BusConnectError, free_tcp_endpoint, load_bus_settings, router_config
+from crystalbox.io.bus import Bus, BusConnectError, free_tcp_endpoint, load_bus_settings, router_config
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"

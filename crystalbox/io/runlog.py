@@ -45,7 +45,7 @@ from mcap.records import Channel, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from .errors import CrystalboxError
+from ..errors import CrystalboxError
 
 logger = logging.getLogger(__name__)
 

@@ -49,14 +49,13 @@ from typing import Any
 
 import zenoh
 
-from .errors import ConfigError, CrystalboxError
+from ..errors import ConfigError, CrystalboxError
+from .endpoints import BUS_CONFIG_ENV, DEFAULT_ROUTER_ENDPOINT
 
 logger = logging.getLogger(__name__)
 
 DEFAULT_MAX_MESSAGE_SIZE = 16 * 1024 * 1024
 WORKER_LEASE_MS = 2500
-DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
-BUS_CONFIG_ENV = "CRYSTALBOX_BUS_CONFIG"
 CONNECT_WARNING_PERIOD = 10.0
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}
 

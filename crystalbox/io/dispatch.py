@@ -26,9 +26,9 @@ How it works (one thread sends; Zenoh callbacks only record into a queue):
   on the dispatching thread, so a callback may write to a log that thread owns.
 
 Front publication (:func:`publish_front`, :func:`serve_fronts`): the coordinator (and
-``crystalbox replay --publish``) pushes a :class:`~crystalbox.protocol.FrontPublication`
+``crystalbox replay --publish``) pushes a :class:`~crystalbox.io.protocol.FrontPublication`
 to ``crystalbox/front`` as a query payload; every service serving that key (the analysis
-service) decodes it and answers with a :class:`~crystalbox.protocol.FrontReceipt`, so the
+service) decodes it and answers with a :class:`~crystalbox.io.protocol.FrontReceipt`, so the
 publisher learns who took it. A query, not a put: the bus has no publish/subscribe, and a
 receipt tells the publisher that nobody was listening instead of leaving it to guess.
 """
@@ -47,11 +47,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from .bus import Bus, Cancel, Declaration
-from .errors import CrystalboxError, ProtocolError
-from .evaluation import Evaluation
-from .expression import ControlLaw
+from ..errors import CrystalboxError, ProtocolError
+from ..evaluation import Evaluation
+from ..expression import ControlLaw
 from .keys import check_worker_id, eval_key, front_key, problem_key, worker_from_token_key, workers_selector
-from .problem import Problem
+from ..problem import Problem
 from .protocol import (
     Candidate,
     ErrorReply,
@@ -163,7 +163,7 @@ class Dispatcher:
     Parameters
     ----------
     bus
-        An open :class:`~crystalbox.bus.Bus` (a client, or the embedded router itself).
+        An open :class:`~crystalbox.io.bus.Bus` (a client, or the embedded router itself).
     problem
         The problem; it is served by hash for the workers to fetch.
     namespace

@@ -11,7 +11,7 @@ deployments share one router without seeing each other's workers.
 ``crystalbox/problem/<hash>``
     The queryable, declared by whoever dispatches, that serves a problem by its content hash.
 ``crystalbox/front``
-    Where final fronts are pushed (a :class:`~crystalbox.protocol.FrontPublication` as a
+    Where final fronts are pushed (a :class:`~crystalbox.io.protocol.FrontPublication` as a
     query payload); each receiver (the analysis service) serves it and answers with a receipt.
 """
 
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import re
 
-from .errors import ProtocolError
+from ..errors import ProtocolError
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
 _HASH = re.compile(r"^[0-9a-f]{64}$")

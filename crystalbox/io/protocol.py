@@ -39,15 +39,15 @@ from typing import Any, ClassVar
 
 import msgpack
 
-from .errors import CrystalboxError, ProtocolError
-from .evaluation import Evaluation
-from .expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire, to_infix
-from .frequency import MeasureSettings
+from ..errors import CrystalboxError, ProtocolError
+from ..evaluation import Evaluation
+from ..expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire, to_infix
+from ..frequency import MeasureSettings
 from .keys import check_problem_hash, check_worker_id
-from .model import OscillatorNetwork
-from .primitives import Primitives
-from .problem import ConstantFit, Objectives, Problem
-from .simulation import KernelSettings, SimulationSettings
+from ..model import OscillatorNetwork
+from ..primitives import Primitives
+from ..problem import ConstantFit, Objectives, Problem
+from ..simulation import KernelSettings, SimulationSettings
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024

@@ -1,0 +1,15 @@
+"""The transport and log layer: the edge between the science core and the world.
+
+- :mod:`crystalbox.io.bus`: the Zenoh adapter (sessions, the router, bus settings);
+  Zenoh types stay inside it.
+- :mod:`crystalbox.io.keys`: every key expression, built by functions.
+- :mod:`crystalbox.io.protocol`: the messages on the bus, typed frozen dataclasses with
+  one msgpack codec, checked against the receiver's limits.
+- :mod:`crystalbox.io.dispatch`: farms evaluations out to workers and collects replies.
+- :mod:`crystalbox.io.runlog`: the MCAP run and analysis logs (writer, reader, schemas).
+- :mod:`crystalbox.io.processes`: starting and stopping child processes.
+
+This layer imports the core (``crystalbox.*``) and never a service or the command line;
+the core never imports it. Import the modules by their full names: importing this
+package loads none of them, so that using one part does not pull in zenoh or mcap.
+"""
