@@ -44,7 +44,8 @@ class _VersionAction(argparse.Action):
             installed = version("crystalbox")
         except PackageNotFoundError:  # a source tree that is not installed
             installed = "0+unknown"
-        parser.exit(message=f"crystalbox {installed}\n")
+        print(f"crystalbox {installed}")  # on stdout, as argparse's own version action does
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
