@@ -16,10 +16,11 @@ checks of critical values, and the report and service for a whole front.
 * :func:`validate` — averaged prediction versus the reference simulation on a grid.
 * :func:`analyze`, :func:`apply_overrides` — the pure entry point of ``crystalbox analyze``.
 
-* :func:`continue_law`, :func:`run_continuation` — pseudo-arclength continuation with
-  located folds, Hopf and branch points (:class:`ContinuationResult`); :func:`curves_of`
-  and :func:`contour_data` — the two-parameter plane; :func:`continue_law_with_auto` —
-  the same with AUTO-07p.
+* :func:`continue_law`, :func:`continue_equilibria` — one-parameter continuation with
+  located folds, Hopf and branch points (:class:`ContinuationResult`), the engine an
+  argument: :data:`CRYSTALBOX` (native pseudo-arclength, the default) or
+  :class:`AutoEngine` (AUTO-07p); :func:`run_continuation` — the native engine's
+  function; :func:`curves_of` and :func:`contour_data` — the two-parameter plane.
 * :func:`floquet` — multipliers of the full system's periodic orbit by shooting;
   :func:`confirm_critical_values` — simulations just below and above critical values.
 * :func:`amplitude_equations`, :func:`compare_order_parameter` — averaging at N in closed
@@ -31,12 +32,14 @@ The derivation is in ``docs/averaging.md``, the methods in ``docs/continuation.m
 """
 
 from .analyze import Analysis, analyze
-from .auto07p import Auto07pError, AutoSettings, auto07p_available, continue_law_with_auto, continue_with_auto
+from .auto07p import Auto07pError, AutoEngine, AutoSettings, auto07p_available
 from .averaging import AveragedSystem, AveragingMethod, average, forcing_terms, reduced_trajectory_start
 from .branches import Branch, ContinuationResult, Curve, EndReason, PointKind, SpecialPoint
 from .confirmation import Confirmation, ConfirmationSettings, CriticalValue, Observable, confirm_critical_values
-from .continuation import ContinuationProblem, ContinuationSettings, PseudoArclength, continue_law, iterate_continuation
+from .arclength import ContinuationProblem, ContinuationSettings, PseudoArclength
+from .continuation import CRYSTALBOX, Crystalbox, iterate_continuation
 from .continuation import continuation as run_continuation
+from .engine import Engine, continue_equilibria, continue_law
 from .equilibria import (
     Equilibrium,
     EquilibriumSearch,
@@ -63,7 +66,7 @@ from .overrides import apply_overrides, override_names
 from .parameters import ContinuationParameter, apply_parameter, continuation_parameter, parameter_names
 from .report import FrontReport, analysis_record, write_report
 from .service import FrontAnalysis, ServiceSettings, analyze_publication, serve
-from .study import LawStudy, StudySettings, study_law
+from .study import LawStudy, Stage, StageResult, StageStatus, StudySettings, study_law
 from .symbolic import LawKind, LinearCoefficients, PreparedLaw, fold_constants, prepare_law
 from .tongue import ArnoldTongue, arnold_tongue
 from .two_parameter import ContourData, contour_data, curves_of
@@ -72,15 +75,18 @@ from .validation import PointComparison, ValidationReport, ValidationSettings, c
 __all__ = [
     "AmplitudeEquations", "OrderParameterComparison", "OrderParameterPrediction", "OrderParameterSettings",
     "PredictionStatus", "amplitude_equations", "compare_order_parameter", "mean_field_law", "predict_order_parameter",
-    "Analysis", "ArnoldTongue", "Auto07pError", "AutoSettings", "AveragedSystem", "AveragingMethod", "Branch",
+    "Analysis", "ArnoldTongue", "Auto07pError", "AutoEngine", "AutoSettings", "CRYSTALBOX", "Crystalbox",
+    "AveragedSystem", "AveragingMethod", "Branch",
     "Confirmation", "ConfirmationSettings", "ContinuationParameter", "ContinuationProblem", "ContinuationResult",
-    "ContinuationSettings", "ContourData", "CriticalValue", "Curve", "EndReason", "Equilibrium", "EquilibriumSearch",
+    "ContinuationSettings", "ContourData", "CriticalValue", "Curve", "EndReason", "Engine", "Equilibrium",
+    "EquilibriumSearch",
     "EquilibriumSettings", "FloquetResult", "FloquetSettings", "FloquetStatus", "FrontAnalysis", "FrontReport",
     "LawKind", "LawStudy", "LinearCoefficients", "NewtonStatus", "Observable", "PointComparison", "PointKind",
-    "PreparedLaw", "PseudoArclength", "ServiceSettings", "SpecialPoint", "Stability", "StudySettings",
+    "PreparedLaw", "PseudoArclength", "ServiceSettings", "SpecialPoint", "Stability", "Stage", "StageResult",
+    "StageStatus", "StudySettings",
     "ValidationReport", "ValidationSettings", "analysis_record", "analyze", "analyze_publication", "apply_overrides",
     "apply_parameter", "arnold_tongue", "auto07p_available", "average", "compare_point", "confirm_critical_values",
-    "continuation_parameter", "continue_law", "continue_law_with_auto", "continue_with_auto", "contour_data",
+    "continuation_parameter", "continue_equilibria", "continue_law", "contour_data",
     "curves_of", "evaluate_expressions", "find_equilibria", "floquet", "fold_constants", "forcing_terms",
     "is_synchronised", "iterate_continuation", "override_names", "parameter_names", "prepare_law",
     "reduced_trajectory_start", "run_continuation", "serve", "study_law", "validate", "write_report",

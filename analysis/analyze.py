@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from crystalbox import ControlLaw, Problem, to_infix
+from crystalbox.records import json_number
 
 from .averaging import AveragedSystem, AveragingMethod, average, reduced_trajectory_start
 from .equilibria import EquilibriumSearch, EquilibriumSettings, find_equilibria, is_synchronised
@@ -65,7 +66,8 @@ class Analysis:
 
         ``equations`` is LaTeX (empty for a numerically averaged law); each equilibrium is
         ``{"state": {name: value}, "eigenvalues": [[re, im], …], "stable": bool}`` and the
-        trivial state's phases are ``null`` (undefined).
+        trivial state's phases are ``null`` (undefined, not a number); non-finite numbers
+        are written as :func:`crystalbox.records.json_number` does.
         """
         return {
             "law": to_infix(self.law),
@@ -74,8 +76,9 @@ class Analysis:
             "state_names": list(self.system.state_names),
             "equilibria": [
                 {
-                    "state": dict(zip(self.system.state_names, e.state)),
-                    "eigenvalues": [[v.real, v.imag] for v in e.eigenvalues],
+                    "state": {name: None if v is None else json_number(v)
+                              for name, v in zip(self.system.state_names, e.state)},
+                    "eigenvalues": [[json_number(v.real), json_number(v.imag)] for v in e.eigenvalues],
                     "stable": e.stable,
                 }
                 for e in self.search.equilibria

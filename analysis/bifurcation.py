@@ -27,8 +27,9 @@ trivial state; that is checked independently: the Cartesian linearisation at the
 (:meth:`~analysis.averaging.AveragedSystem.origin_matrix`) has an eigenvalue with zero real
 part at the extrapolated value, and its real part is reported as the residual.
 
-This module takes the continuation problem and algorithm as arguments, so it does not
-import :mod:`analysis.continuation`.
+This module takes the continuation problem and algorithm as arguments; their types come
+from :mod:`analysis.arclength`, so it does not import :mod:`analysis.continuation`
+(which imports it).
 """
 
 from __future__ import annotations
@@ -36,15 +37,12 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.optimize import brentq
 
+from .arclength import BranchPoint, ContinuationProblem, ContinuationSettings, PseudoArclength
 from .branches import EndReason, PointKind, SpecialPoint
-
-if TYPE_CHECKING:
-    from .continuation import BranchPoint, ContinuationProblem, ContinuationSettings, PseudoArclength
 
 logger = logging.getLogger(__name__)
 
@@ -312,8 +310,6 @@ def _scan(problem: ContinuationProblem, algorithm: PseudoArclength, points: Sequ
 def _refine(problem: ContinuationProblem, algorithm: PseudoArclength, a: BranchPoint, b: BranchPoint,
             settings: ContinuationSettings, count: int = 32) -> list[BranchPoint] | None:
     """The step a → b re-walked in ``count`` pieces (each corrected from the previous one)."""
-    from .continuation import BranchPoint as Point  # runtime import: continuation imports this module
-
     segment = _Segment(problem, algorithm, a, b, settings)
     out = [a]
     z_previous, t_previous = segment.za, a.tangent
@@ -329,7 +325,7 @@ def _refine(problem: ContinuationProblem, algorithm: PseudoArclength, a: BranchP
         tangent = algorithm.tangent(problem.full_jacobian(result.z), t_previous)
         state, value = problem.unpack(result.z)
         eigenvalues = problem.eigenvalues(state, value)
-        out.append(Point(
+        out.append(BranchPoint(
             value=value, state=state, tangent=tangent, eigenvalues=eigenvalues,
             unstable_count=int(np.sum(eigenvalues.real > settings.stability_tolerance)),
             stable=bool(np.all(eigenvalues.real < -settings.stability_tolerance)), iterations=result.iterations,

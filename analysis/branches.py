@@ -3,7 +3,8 @@
 These types are shared by the continuation engine (:mod:`analysis.continuation`), the
 bifurcation detector (:mod:`analysis.bifurcation`), the two-parameter continuation
 (:mod:`analysis.two_parameter`), a second engine (AUTO-07p) and the report writer; they
-hold plain arrays and numbers only, so a result can be serialised with :meth:`to_json`.
+hold plain arrays and numbers only, so a result can be serialised with :meth:`to_json`
+(non-finite numbers as the strings of :func:`crystalbox.records.json_number`).
 
 State vectors are ordered ``(R0, ..., R_{N-1}, psi1, ..., psi_{N-1})`` as in
 :class:`analysis.averaging.AveragedSystem`; phases along a branch are continuous (not
@@ -13,10 +14,11 @@ wrapped), so a branch that closes modulo 2π may end at a phase shifted by 2π.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass
 
 import numpy as np
+
+from crystalbox.records import json_number
 
 
 class PointKind(enum.StrEnum):
@@ -54,12 +56,6 @@ _END_MESSAGES = {
     EndReason.MAX_STEPS: "step budget exhausted: increase max_steps",
     EndReason.CORRECTOR_FAILED: "Newton corrector failed at the minimum step: decrease min_step or loosen tolerance",
 }
-
-
-def _finite(x: float) -> float | None:
-    """JSON has no NaN/inf: map them to null."""
-    x = float(x)
-    return x if math.isfinite(x) else None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -112,12 +108,12 @@ class SpecialPoint:
         """Plain-JSON form (keys ``kind``, ``param``, ``state``, ``located`` are a fixed contract)."""
         return {
             "kind": str(self.kind),
-            "param": _finite(self.value),
-            "state": [_finite(s) for s in self.state],
+            "param": json_number(self.value),
+            "state": [json_number(s) for s in self.state],
             "located": bool(self.located),
-            "bracket": [_finite(b) for b in self.bracket],
-            "residual": _finite(self.residual),
-            "eigenvalues": [[_finite(complex(e).real), _finite(complex(e).imag)] for e in self.eigenvalues],
+            "bracket": [json_number(b) for b in self.bracket],
+            "residual": json_number(self.residual),
+            "eigenvalues": [[json_number(complex(e).real), json_number(complex(e).imag)] for e in self.eigenvalues],
             "branch": int(self.branch),
             "meaning": self.meaning,
             "end_reason": None if self.end_reason is None else str(self.end_reason),
@@ -165,8 +161,8 @@ class Branch:
         """Plain-JSON form (keys ``param``, ``states``, ``stable`` are a fixed contract)."""
         return {
             "parameter": self.parameter,
-            "param": [_finite(v) for v in self.values],
-            "states": [[_finite(s) for s in row] for row in self.states],
+            "param": [json_number(v) for v in self.values],
+            "states": [[json_number(s) for s in row] for row in self.states],
             "stable": [bool(s) for s in self.stable],
             "unstable_count": [int(u) for u in self.unstable_count],
             "ends": [str(e) for e in self.ends],
@@ -210,9 +206,9 @@ class ContinuationResult:
         """Plain-JSON form: ``parameter, bounds, state_names, fixed, engine, branches, special_points``."""
         return {
             "parameter": self.parameter,
-            "bounds": [float(self.bounds[0]), float(self.bounds[1])],
+            "bounds": [json_number(self.bounds[0]), json_number(self.bounds[1])],
             "state_names": list(self.state_names),
-            "fixed": {k: _finite(v) for k, v in self.fixed.items()},
+            "fixed": {k: json_number(v) for k, v in self.fixed.items()},
             "engine": self.engine,
             "branches": [b.to_json() for b in self.branches],
             "special_points": [p.to_json() for p in self.special_points],
@@ -251,7 +247,7 @@ class Curve:
         return {
             "kind": str(self.kind),
             "parameters": list(self.parameters),
-            "values": [[_finite(v) for v in row] for row in self.values],
-            "states": [[_finite(s) for s in row] for row in self.states],
+            "values": [[json_number(v) for v in row] for row in self.values],
+            "states": [[json_number(s) for s in row] for row in self.states],
             "ends": [str(e) for e in self.ends],
         }

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 from crystalbox import ControlLaw, Evaluation, Problem
 from crystalbox.evaluation import NO_FREQUENCY
+from crystalbox.records import json_number
 
 Evaluator = Callable[[Sequence[tuple[Problem, ControlLaw]]], list[Evaluation]]
 """Scores a batch of (problem, law) pairs, in order."""
@@ -178,13 +179,13 @@ class Confirmation:
     sentence: str
 
     def to_json(self) -> dict:
-        """Plain data (NaN as None)."""
+        """Plain data (non-finite numbers as in :func:`crystalbox.records.json_number`)."""
 
         def side(check: SideCheck) -> dict:
             spread = check.frequency_spread
             return {
                 "parameter_value": check.parameter_value,
-                "frequency_spread": spread if math.isfinite(spread) else None,
+                "frequency_spread": json_number(spread),
                 "verdict": check.verdict.value,
                 "holds": check.holds,
                 "flags": list(check.flags),

@@ -58,6 +58,7 @@ from scipy.integrate import solve_ivp
 from crystalbox import ControlLaw, Problem, to_sympy
 from crystalbox.expression import law_function, symbol
 from crystalbox.model import VectorFieldCoefficients, sensor_index, vector_field, vector_field_coefficients
+from crystalbox.records import json_number
 
 from .equilibria import Stability
 from .numeric import Program, compile_expressions
@@ -230,23 +231,21 @@ class FloquetResult:
         return tuple(math.log(abs(m)) / self.period if abs(m) > 0 else -math.inf for m in self.multipliers)
 
     def to_json(self) -> dict:
-        """Plain data (complex numbers as ``[re, im]``, NaN as None)."""
-
-        def number(value: float) -> float | None:
-            return float(value) if math.isfinite(value) else None
-
+        """Plain data (complex numbers as ``[re, im]``; non-finite numbers as in
+        :func:`crystalbox.records.json_number`)."""
+        number = json_number
         return {
             "status": self.status.code,
             "message": self.message,
             "period": number(self.period),
             "frequency": number(self.frequency),
-            "multipliers": [[m.real, m.imag] for m in self.multipliers],
-            "moduli": [abs(m) for m in self.multipliers],
+            "multipliers": [[number(m.real), number(m.imag)] for m in self.multipliers],
+            "moduli": [number(abs(m)) for m in self.multipliers],
             "trivial_index": self.trivial_index,
             "trivial_error": number(self.trivial_error),
             "stability": None if self.stability is None else self.stability.value,
-            "orbit_start": list(self.orbit_start),
-            "orbit_amplitudes": list(self.orbit_amplitudes),
+            "orbit_start": [number(v) for v in self.orbit_start],
+            "orbit_amplitudes": [number(v) for v in self.orbit_amplitudes],
             "section": self.section,
             "closure": number(self.closure),
             "residual": number(self.residual),

@@ -3,9 +3,12 @@
 ``sympy.lambdify`` generates Python source and ``exec``s it; crystalbox never executes
 generated code. :func:`evaluate_expressions` instead walks each expression tree once per
 call and applies the numpy function of every node. Only the node types that the averaged
-equations of a control law built from {+, −, ·, sin, cos, exp} can contain are accepted:
-``Add``, ``Mul``, ``Pow`` with a numeric exponent, ``sin``, ``cos``, ``exp``, symbols and
-real numbers (including ``pi`` and ``E``). Anything else raises
+equations of a control law built from the primitive registry can contain are accepted:
+``Add``, ``Mul``, ``Pow`` with a numeric exponent, symbols, real numbers (including ``pi``
+and ``E``) and ``true``/``false``, plus the function nodes that the registry's sympy forms
+produce, each with the numpy form its entry declares (``symbolic_nodes`` of
+:data:`crystalbox.primitives.FUNCTIONS`: ``sin``, ``cos``, ``exp``, ``tanh``, and for the
+protected division ``Piecewise``, ``Abs`` and ``<``). Anything else raises
 :class:`~crystalbox.errors.ExpressionError` naming the node.
 
 The expressions are first flattened into a :class:`Program`, a tape of numpy operations
@@ -16,28 +19,33 @@ thousands of right-hand-side calls of an integration.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 import sympy
+from sympy.logic.boolalg import BooleanAtom
 
-from crystalbox import ExpressionError
+from crystalbox.errors import ExpressionError
+from crystalbox.primitives import FUNCTIONS
 
 @dataclass(frozen=True, slots=True, eq=False)
 class Program:
     """Expressions flattened into a tape of numpy operations, evaluated without sympy.
 
-    ``inputs`` are the free symbols in slot order; ``instructions`` are
+    ``inputs`` are the free symbols in slot order; ``constants`` the numbers (and
+    booleans, for ``Piecewise`` conditions) after them; ``instructions`` are
     ``(operation, argument slots, exponent)`` in topological order, each writing the next
-    slot; ``outputs`` are the slots of the expressions. Walking the sympy tree once at
+    slot, where the operation is ``"add"``, ``"mul"``, ``"pow"`` or a sympy node class of
+    the registry; ``outputs`` are the slots of the expressions. Walking the sympy tree once at
     compile time and only the tape afterwards makes an evaluation a few microseconds per
     node instead of the cost of hashing sympy objects.
     """
 
     inputs: tuple[sympy.Symbol, ...]
-    constants: tuple[float, ...]
-    instructions: tuple[tuple[str, tuple[int, ...], int | float | None], ...]
+    constants: tuple[float | bool, ...]
+    instructions: tuple[tuple[str | type, tuple[int, ...], int | float | None], ...]
     outputs: tuple[int, ...]
 
     def run(self, values: Mapping[sympy.Symbol, float | np.ndarray]) -> list[np.ndarray]:
@@ -49,7 +57,7 @@ class Program:
             # numpy values, not Python floats: 0.0 ** -1 must give inf (reported as a
             # singular row by the caller), not raise ZeroDivisionError.
             slots.append(np.asarray(values[s], dtype=float))
-        slots.extend(np.float64(c) for c in self.constants)
+        slots.extend(np.bool_(c) if isinstance(c, bool) else np.float64(c) for c in self.constants)
         for operation, args, exponent in self.instructions:
             if operation == "add":
                 result = slots[args[0]]
@@ -62,13 +70,20 @@ class Program:
             elif operation == "pow":
                 result = np.power(slots[args[0]], exponent)
             else:
-                result = _NUMPY[operation](slots[args[0]])
+                result = _NUMPY[operation](*(slots[a] for a in args))
             slots.append(result)
         return [np.asarray(slots[i], dtype=float) for i in self.outputs]
 
 
-_NUMPY = {"sin": np.sin, "cos": np.cos, "exp": np.exp}
-_NAMES = {sympy.sin: "sin", sympy.cos: "cos", sympy.exp: "exp"}
+def _numpy_forms() -> Mapping[type, Callable[..., object]]:
+    forms: dict[type, Callable[..., object]] = {}
+    for function in FUNCTIONS.values():
+        forms.update(function.symbolic_nodes)
+    return MappingProxyType(forms)
+
+
+_NUMPY = _numpy_forms()
+"""numpy form of every sympy node class the registry's sympy forms produce (besides Add, Mul, Pow)."""
 
 
 def compile_expressions(expressions: Sequence[sympy.Expr]) -> Program:
@@ -89,8 +104,8 @@ def compile_expressions(expressions: Sequence[sympy.Expr]) -> Program:
             current, expanded = stack.pop()
             if current in seen and not expanded:
                 continue
-            if current.is_Number or current.is_NumberSymbol:
-                if not current.is_real:
+            if current.is_Number or current.is_NumberSymbol or isinstance(current, BooleanAtom):
+                if not isinstance(current, BooleanAtom) and not current.is_real:
                     raise ExpressionError(f"cannot evaluate the non-real number {current}")
                 seen.add(current)
                 numbers.append(current)
@@ -116,10 +131,10 @@ def compile_expressions(expressions: Sequence[sympy.Expr]) -> Program:
             exponent = int(node.exp) if node.exp.is_Integer else float(node.exp)
             instructions.append(("pow", (slot[node.base],), exponent))
         else:
-            instructions.append((_NAMES[node.func], (slot[node.args[0]],), None))
+            instructions.append((node.func, tuple(slot[a] for a in node.args), None))
     return Program(
         inputs=tuple(inputs),
-        constants=tuple(float(n) for n in numbers),
+        constants=tuple(bool(n) if isinstance(n, BooleanAtom) else float(n) for n in numbers),
         instructions=tuple(instructions),
         outputs=tuple(slot[e] for e in expressions),
     )
@@ -159,9 +174,10 @@ def _check_supported(node: sympy.Basic) -> None:
         if not node.exp.is_Number or not node.exp.is_real:
             raise ExpressionError(f"cannot evaluate {node}: only numeric real exponents are supported")
         return
-    if node.func in _NAMES and len(node.args) == 1:
+    if node.func in _NUMPY:
         return
+    known = ", ".join(sorted(f.__name__ for f in _NUMPY))
     raise ExpressionError(
         f"cannot evaluate the sympy node {type(node).__name__} in {str(node)[:80]!r}: "
-        "only Add, Mul, Pow, sin, cos, exp, symbols and real numbers are supported"
+        f"only Add, Mul, Pow, symbols, real numbers and the registry's nodes ({known}) are supported"
     )

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from crystalbox import Problem, law_to_wire, to_infix
+from crystalbox.records import json_number
 
 from .branches import ContinuationResult
 from .figures import draw_arnold_tongue, draw_bifurcation, draw_kuramoto, draw_parameter_plane, save
@@ -135,8 +136,8 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
     if analysis is None:
         network = _network_lines(study) if study.order_parameter is not None or study.kuramoto is not None else []
         lines += network
-        lines += ["Notes:" if network else "The law could not be analysed:", "", *(f"- {note}" for note in study.notes),
-                  ""]
+        lines += ["Stages not completed:" if network else "The law could not be analysed:", "",
+                  *_stage_table(study), ""]
         for key, path in figures.items():
             lines += [f"![{key}]({path.relative_to(directory).as_posix()})", ""]
         return lines
@@ -219,9 +220,18 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
     }
     for key, path in figures.items():
         lines += [f"![{captions[key]}]({path.relative_to(directory).as_posix()})", "", f"*{captions[key]}*", ""]
-    for note in study.notes:
-        lines.append(f"> note: {note}")
+    if study.unsuccessful:
+        lines += ["Stages not completed (the results above do not use them):", "", *_stage_table(study)]
     lines += ["", f"(analysed in {study.seconds:.1f} s)", ""]
+    return lines
+
+
+def _stage_table(study: LawStudy) -> list[str]:
+    """A table of the stages that failed or were skipped: stage, status, message."""
+    lines = ["| stage | status | message |", "|---|---|---|"]
+    for stage in study.unsuccessful:
+        message = stage.message.replace("|", "\\|").replace("\n", " ")
+        lines.append(f"| {stage.title} | **{stage.status}** | {message} |")
     return lines
 
 
@@ -283,12 +293,16 @@ def write_report(
 def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path | None) -> dict:
     """The ``/analysis`` log record of one law (schema in :mod:`crystalbox.io.runlog`)."""
     analysis = study.analysis
+    first = study.stages[0] if study.stages else None
     record: dict = {
         "run_id": run_id,
         "front_index": study.index,
         "source": source,
-        "status": "ok" if analysis is not None else "failed",
-        "message": "; ".join(study.notes) or None,
+        # The first stage (the averaging, or the closed form of a large network) decides
+        # whether there is an analysis at all; every stage's own status is in "stages".
+        "status": "ok" if analysis is not None else (str(first.status) if first is not None else "failed"),
+        "message": "; ".join(f"{s.stage}: {s.status}: {s.message}" for s in study.unsuccessful) or None,
+        "stages": [s.to_json() for s in study.stages],
         "law": {"tree": law_to_wire(study.law), "infix": to_infix(study.law)},
         "seconds": study.seconds,
         "report": None if report is None else str(report),
@@ -300,13 +314,13 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
             "variables": list(system.state_names),
             "equations": [{"lhs": line.split(" = ", 1)[0], "rhs": line.split(" = ", 1)[1]}
                           for line in system.latex()],
-            "parameters": {n: _number(v) for n, v in system.parameters.items()},
+            "parameters": {n: json_number(v) for n, v in system.parameters.items()},
         }
         record["equilibria"] = [
-            {"state": [_number(math.nan if v is None else v) for v in e.state],
+            {"state": [json_number(math.nan if v is None else v) for v in e.state],
              "state_names": list(system.state_names),
              "stable": e.stable,
-             "eigenvalues": [[_number(v.real), _number(v.imag)] for v in e.eigenvalues],
+             "eigenvalues": [[json_number(v.real), json_number(v.imag)] for v in e.eigenvalues],
              "kind": "trivial" if e.trivial else "locked"}
             for e in analysis.search.equilibria
         ]
@@ -316,9 +330,9 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
     if study.order_parameter is not None:
         comparison = study.order_parameter
         record["order_parameter"] = {
-            "predicted_mean_r": _number(comparison.predicted.mean_r),
+            "predicted_mean_r": json_number(comparison.predicted.mean_r),
             "prediction_status": comparison.predicted.status.code,
-            "simulated_mean_r": _number(comparison.simulated_mean_r),
+            "simulated_mean_r": json_number(comparison.simulated_mean_r),
             "simulation_status": comparison.simulation_status,
         }
     record["critical_values"] = [p.to_json() for p in study.critical]
@@ -326,15 +340,10 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
         f = study.floquet
         record["floquet"] = {
             "verdict": f.stability.value if f.converged else f.status.code,
-            "multipliers": [[_number(m.real), _number(m.imag)] for m in f.multipliers],
+            "multipliers": [[json_number(m.real), json_number(m.imag)] for m in f.multipliers],
             "message": f.message,
         }
     return record
 
 
-def _number(value: float) -> float | str:
-    value = float(value)
-    if math.isfinite(value):
-        return value
-    return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
 

@@ -25,14 +25,15 @@ from pathlib import Path
 
 import numpy as np
 
-from crystalbox import CrystalboxError
-from crystalbox.io.bus import Bus
+from crystalbox import CrystalboxError, ProtocolError
+from crystalbox.io.bus import Bus, Declaration
 from crystalbox.problem import ConstantFit
-from crystalbox.io.dispatch import serve_fronts
-from crystalbox.io.protocol import FrontPublication
-from crystalbox.io.runlog import ANALYSIS_LOG_NAME, AnalysisLogWriter
+from crystalbox.io.keys import check_worker_id, front_key
+from crystalbox.io.protocol import FrontPublication, FrontReceipt
+from crystalbox.io.runlog import ANALYSIS_LOG_NAME
 
 from .confirmation import Evaluator
+from .log import AnalysisLogWriter
 from .report import FrontReport, analysis_record, write_report
 from .study import LawStudy, Progress, StudySettings, TrajectoryFunction, study_law
 from .tongue import arnold_tongue
@@ -154,6 +155,53 @@ def analyze_publication(
     say(f"report written to {report.path}")
     return FrontAnalysis(run_id=publication.run_id, studies=tuple(studies), report=report, log=log_path,
                          seconds=time.perf_counter() - started)
+
+
+def serve_fronts(bus: Bus, on_front: Callable[[FrontPublication], None], *, receiver: str,
+                 namespace: str = "") -> Declaration:
+    """Answer the fronts published on ``crystalbox/front``: ``on_front(publication)``, then a receipt.
+
+    The publisher (``crystalbox run``, ``replay --publish``) waits for the receipts with a
+    deadline (:func:`coordinator.publication.publish_front`), so a front is answered only
+    after ``on_front`` has taken it; ``on_front`` runs on Zenoh's thread, so it must hand
+    the publication over (a queue) and return. A payload that is not a valid
+    :class:`FrontPublication` is logged and not answered.
+
+    Parameters
+    ----------
+    bus
+        The bus session.
+    on_front
+        Receives each valid publication.
+    receiver
+        This service's id (one key segment), named in the receipts.
+    namespace
+        Key namespace of the run.
+
+    Returns
+    -------
+    Declaration
+        Close it to stop answering.
+
+    Raises
+    ------
+    crystalbox.ProtocolError
+        On a receiver id that is not one key segment.
+    """
+    check_worker_id(receiver)
+
+    def respond(payload: bytes | None) -> bytes | None:
+        if payload is None:
+            return None
+        try:
+            publication = FrontPublication.from_bytes(payload)
+        except ProtocolError as error:
+            logger.warning("ignoring an invalid front publication: %s", error)
+            return None
+        on_front(publication)
+        return FrontReceipt(run_id=publication.run_id, receiver=receiver, laws=len(publication.laws)).to_bytes()
+
+    return bus.serve(front_key(namespace), respond)
 
 
 def serve(

@@ -22,17 +22,21 @@ amplitude equations of a linear law and their predicted r against the simulated 
 
 Simulations go through injected callables (the command passes the compiled kernel or the
 worker pool), so this module stays pure: results in, results out, progress through a
-callback. A stage that fails for a law (an expression the averaging cannot treat, say)
-is recorded as a note and the other stages go on.
+callback. Every stage returns a :class:`StageResult` (status, message, value): a stage
+that fails for a law (an expression the averaging cannot treat, say) is a FAILED result
+carrying the error, the stages that do not depend on it go on, and :class:`LawStudy` is
+built once from the results.
 """
 
 from __future__ import annotations
 
+import enum
 import logging
 import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -51,7 +55,9 @@ from .confirmation import (
     Observable,
     confirm_critical_values,
 )
-from .continuation import ContinuationProblem, ContinuationSettings, continuation
+from .arclength import ContinuationProblem, ContinuationSettings
+from .continuation import Crystalbox
+from .engine import Engine, continue_equilibria
 from .floquet import FloquetResult, FloquetSettings, floquet
 from .network import OrderParameterComparison, compare_order_parameter
 from .parameters import GAIN, apply_parameter, continuation_parameters
@@ -65,6 +71,11 @@ TrajectoryFunction = Callable[[Problem, ControlLaw], Trajectory]
 Progress = Callable[[str], None]
 
 COUPLING = "c"
+T = TypeVar("T")
+
+
+class SimulationError(CrystalboxError):
+    """A simulation a stage needs stopped early (its status is in the message)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -74,7 +85,12 @@ class StudySettings:
     Parameters
     ----------
     continuation
-        Settings of every one-parameter continuation.
+        Settings of the native kernels: the two-parameter curves, the corrections of the
+        contour grid, and the native engine when ``engine`` is not given.
+    engine
+        The engine of every one-parameter continuation (the law parameter, the coupling,
+        the families, the contour grid's rows): :class:`~analysis.engine.Engine`; by
+        default the native :class:`~analysis.continuation.Crystalbox` with ``continuation``.
     law_parameter_span
         The law parameter is continued over ``[0, max(span · |p0|, law_parameter_floor)]``
         (mirrored for a negative nominal value ``p0``).
@@ -105,6 +121,7 @@ class StudySettings:
     """
 
     continuation: ContinuationSettings = ContinuationSettings()
+    engine: Engine | None = None
     law_parameter_span: float = 2.0
     law_parameter_floor: float = 0.2
     zoom_margin: float = 1.5
@@ -125,6 +142,10 @@ class StudySettings:
             raise ValueError("coupling_span and coupling_floor must be > 0")
         if self.grid < 0 or self.grid == 1:
             raise ValueError(f"grid must be 0 (off) or >= 2 points per axis, got {self.grid}")
+        if self.engine is None:
+            object.__setattr__(self, "engine", Crystalbox(self.continuation))
+        elif not isinstance(self.engine, Engine):
+            raise ValueError(f"engine must have a name and run(problem, starts=...), got {self.engine!r}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -179,31 +200,158 @@ class KuramotoTrace:
         return float(np.nanmean(window)) if window.size else math.nan
 
 
+class StageStatus(enum.StrEnum):
+    """How a stage of :func:`study_law` ended; :attr:`explanation` says what that means."""
+
+    OK = "ok"
+    FAILED = "failed"  # it raised a numerical or input error; the message is the error
+    SKIPPED = "skipped"  # it does not apply to this law or problem; the message says why
+
+    @property
+    def explanation(self) -> str:
+        """A readable sentence for reports."""
+        return _STATUS_EXPLANATIONS[self]
+
+
+_STATUS_EXPLANATIONS = {
+    StageStatus.OK: "computed",
+    StageStatus.FAILED: "failed: the stage raised an error for this law (the message is the error); the others ran",
+    StageStatus.SKIPPED: "skipped: the stage does not apply to this law or problem (the message says why)",
+}
+
+
+class Stage(enum.StrEnum):
+    """The stages of :func:`study_law` (see the module docstring)."""
+
+    ANALYSIS = "analysis"  # simplification, averaging and equilibria
+    SET_UP = "set_up"  # the averaged system with the continuation parameters
+    LAW_CONTINUATION = "law_continuation"
+    COUPLING_CONTINUATION = "coupling_continuation"
+    LAW_FAMILY = "law_family"  # one per fixed coupling
+    COUPLING_FAMILY = "coupling_family"  # one per fixed law-parameter value
+    CURVES = "curves"
+    CONTOURS = "contours"
+    CONFIRMATION = "confirmation"
+    FLOQUET = "floquet"
+    KURAMOTO = "kuramoto"
+    ORDER_PARAMETER = "order_parameter"
+
+
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class StageResult(Generic[T]):
+    """What one stage of :func:`study_law` returned: failure is data.
+
+    Attributes
+    ----------
+    stage
+        Which stage.
+    title
+        What it computed, e.g. ``"continuation in k over [0, 2]"``.
+    status
+        OK, FAILED or SKIPPED.
+    message
+        Why it failed or was skipped ("" when OK).
+    value
+        The stage's result when OK, else None. A family member's value is
+        ``(fixed value, ContinuationResult)``.
+    seconds
+        Wall time of the stage.
+    """
+
+    stage: Stage
+    title: str
+    status: StageStatus
+    message: str = ""
+    value: T | None = None
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.status is StageStatus.OK
+
+    def to_json(self) -> dict:
+        """``{stage, title, status, message, seconds}`` (the value is recorded by its own key)."""
+        return {"stage": str(self.stage), "title": self.title, "status": str(self.status),
+                "message": self.message or None, "seconds": self.seconds}
+
+
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class LawStudy:
-    """Everything computed for one law (see the module docstring); None where a stage was skipped."""
+    """Everything computed for one law, built once from its stage results.
+
+    The values (``analysis``, ``law_continuation``, ...) are read off :attr:`stages`:
+    None (or empty) where a stage failed, was skipped or was not requested.
+    ``critical`` holds the critical values, confirmed by direct simulation when the
+    confirmation stage succeeded.
+    """
 
     index: int
     law: ControlLaw
-    analysis: Analysis | None
     law_parameter: str | None
     nominal: dict[str, float]
-    law_continuation: ContinuationResult | None = None
-    coupling_continuation: ContinuationResult | None = None
-    law_family: tuple[tuple[float, ContinuationResult], ...] = ()
-    coupling_family: tuple[tuple[float, ContinuationResult], ...] = ()
-    curves: tuple[Curve, ...] = ()
-    contours: ContourData | None = None
+    stages: tuple[StageResult, ...]
     critical: tuple[CriticalPoint, ...] = ()
-    floquet: FloquetResult | None = None
-    kuramoto: KuramotoTrace | None = None
-    order_parameter: OrderParameterComparison | None = None
-    notes: tuple[str, ...] = ()
     seconds: float = 0.0
 
     @property
     def infix(self) -> str:
         return to_infix(self.law)
+
+    def _value(self, stage: Stage):
+        return next((s.value for s in self.stages if s.stage is stage and s.ok), None)
+
+    def _family(self, stage: Stage) -> tuple[tuple[float, ContinuationResult], ...]:
+        return tuple(s.value for s in self.stages if s.stage is stage and s.ok)
+
+    @property
+    def analysis(self) -> Analysis | None:
+        return self._value(Stage.ANALYSIS)
+
+    @property
+    def law_continuation(self) -> ContinuationResult | None:
+        return self._value(Stage.LAW_CONTINUATION)
+
+    @property
+    def coupling_continuation(self) -> ContinuationResult | None:
+        return self._value(Stage.COUPLING_CONTINUATION)
+
+    @property
+    def law_family(self) -> tuple[tuple[float, ContinuationResult], ...]:
+        return self._family(Stage.LAW_FAMILY)
+
+    @property
+    def coupling_family(self) -> tuple[tuple[float, ContinuationResult], ...]:
+        return self._family(Stage.COUPLING_FAMILY)
+
+    @property
+    def curves(self) -> tuple[Curve, ...]:
+        return tuple(self._value(Stage.CURVES) or ())
+
+    @property
+    def contours(self) -> ContourData | None:
+        return self._value(Stage.CONTOURS)
+
+    @property
+    def floquet(self) -> FloquetResult | None:
+        return self._value(Stage.FLOQUET)
+
+    @property
+    def kuramoto(self) -> KuramotoTrace | None:
+        return self._value(Stage.KURAMOTO)
+
+    @property
+    def order_parameter(self) -> OrderParameterComparison | None:
+        return self._value(Stage.ORDER_PARAMETER)
+
+    @property
+    def unsuccessful(self) -> tuple[StageResult, ...]:
+        """The stages that failed or were skipped, in the order they ran."""
+        return tuple(s for s in self.stages if not s.ok)
+
+    @property
+    def notes(self) -> tuple[str, ...]:
+        """``"title: status: message"`` of every stage that failed or was skipped."""
+        return tuple(f"{s.title}: {s.status}: {s.message}" for s in self.unsuccessful)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -283,11 +431,14 @@ def critical_points(result: ContinuationResult, *, zero: float = 1e-6) -> tuple[
     return tuple(found)
 
 
-def _kuramoto(problem: Problem, law: ControlLaw, trajectory: TrajectoryFunction) -> KuramotoTrace | None:
+def _kuramoto(problem: Problem, law: ControlLaw, trajectory: TrajectoryFunction) -> KuramotoTrace:
+    """r(t) of both simulations; raises :class:`SimulationError` (a FAILED stage) when one stopped early."""
     controlled = trajectory(problem, law)
     uncontrolled = trajectory(problem, UNCONTROLLED)
-    if not (controlled.status.ok and uncontrolled.status.ok):
-        return None
+    for which, simulated in (("controlled", controlled), ("uncontrolled", uncontrolled)):
+        if not simulated.status.ok:
+            raise SimulationError(f"the {which} simulation stopped: {simulated.status.code}: "
+                                  f"{simulated.status.message}")
     transient = problem.simulation.t_start + problem.measure.transient_fraction * (
         problem.simulation.t_end - problem.simulation.t_start
     )
@@ -321,7 +472,7 @@ def study_law(
     law
         The law with its constant values.
     settings
-        What to compute.
+        What to compute, and the continuation engine.
     index
         The law's position on its front (for reports).
     evaluate
@@ -334,52 +485,66 @@ def study_law(
     Returns
     -------
     LawStudy
-        Stages that could not run leave a note instead of raising.
+        One :class:`StageResult` per stage run; a stage that fails is a FAILED result
+        with the error as its message, and the stages that do not depend on it go on.
     """
     started = time.perf_counter()
     say = progress or (lambda message: None)
-    notes: list[str] = []
     infix = to_infix(law)
     parameter = law_parameter_of(law)
     nominal = {parameter: law.constant_values.get(parameter, 1.0), COUPLING: float(problem.network.c2)}
+    stages: list[StageResult] = []
 
-    def stage(what: str, compute: Callable[[], object]) -> object | None:
-        say(f"law {index} ({infix}): {what}")
+    def stage(which: Stage, title: str, compute: Callable[[], object]) -> StageResult:
+        say(f"law {index} ({infix}): {title}")
+        began = time.perf_counter()
         try:
-            return compute()
+            value = compute()
         except (CrystalboxError, ValueError, ArithmeticError, np.linalg.LinAlgError) as error:
-            notes.append(f"{what}: {error}")
-            logger.warning("law %d (%s): %s failed: %s", index, infix, what, error)
-            return None
+            logger.warning("law %d (%s): %s failed: %s", index, infix, title, error)
+            result = StageResult(stage=which, title=title, status=StageStatus.FAILED, message=str(error),
+                                 seconds=time.perf_counter() - began)
+        else:
+            result = StageResult(stage=which, title=title, status=StageStatus.OK, value=value,
+                                 seconds=time.perf_counter() - began)
+        stages.append(result)
+        return result
+
+    def skipped(which: Stage, title: str, why: str) -> None:
+        stages.append(StageResult(stage=which, title=title, status=StageStatus.SKIPPED, message=why))
+
+    def done(critical: Sequence[CriticalPoint] = ()) -> LawStudy:
+        return LawStudy(index=index, law=law, law_parameter=parameter, nominal=nominal, stages=tuple(stages),
+                        critical=tuple(critical), seconds=time.perf_counter() - started)
 
     if problem.network.size > settings.symbolic_size_limit:
-        return _study_network(problem, law, index, nominal, parameter, trajectory, stage, notes, started)
+        _study_network(problem, law, trajectory, stage, skipped)
+        return done()
 
-    analysis = stage("simplification, averaging and equilibria", lambda: analyze(problem, law))
-    result = LawStudy(index=index, law=law, analysis=analysis, law_parameter=parameter, nominal=nominal)
-    if analysis is None:
-        return replace(result, notes=tuple(notes), seconds=time.perf_counter() - started)
-
+    analysis = stage(Stage.ANALYSIS, "simplification, averaging and equilibria", lambda: analyze(problem, law))
+    if not analysis.ok:
+        return done()
     names = (parameter, COUPLING) if problem.network.size >= 2 else (parameter,)
-    prepared = stage("continuation set-up", lambda: _set_up(problem, law, names, notes))
-    if prepared is None:
-        return replace(result, notes=tuple(notes), seconds=time.perf_counter() - started)
-    system, law_parameter, coupling = prepared
+    prepared = stage(Stage.SET_UP, "continuation set-up",
+                     lambda: _set_up(problem, law, names))
+    if not prepared.ok:
+        return done()
+    system, law_parameter, coupling, unusable = prepared.value
     law_bounds = (_interval(law_parameter.value, settings.law_parameter_span, settings.law_parameter_floor)
                   if law_parameter is not None else (0.0, 1.0))
     c0 = coupling.value if coupling is not None else 0.0
     coupling_bounds = (0.0, max(settings.coupling_span * c0, settings.coupling_floor))
 
     def run(parameter_object, bounds, fixed=None) -> ContinuationResult:
-        return continuation(
-            ContinuationProblem(system=system, parameter=parameter_object, bounds=bounds, fixed=fixed or {}),
-            settings.continuation,
-        )
+        continued = ContinuationProblem(system=system, parameter=parameter_object, bounds=bounds, fixed=fixed or {})
+        return continue_equilibria(continued, engine=settings.engine)
 
-    law_result = None
+    law_title = f"continuation in {parameter} over [{law_bounds[0]:.4g}, {law_bounds[1]:.4g}]"
     if law_parameter is not None:
-        law_result = stage(f"continuation in {parameter} over [{law_bounds[0]:.4g}, {law_bounds[1]:.4g}]",
-                           lambda: run(law_parameter, law_bounds))
+        law_result = stage(Stage.LAW_CONTINUATION, law_title, lambda: run(law_parameter, law_bounds)).value
+    else:
+        skipped(Stage.LAW_CONTINUATION, law_title, f"no continuation in {parameter}: {unusable}")
+        law_result = None
     # The families and the plane zoom in on where the special points are (the nominal
     # value found by the GP may lie far beyond them, as k = 1 does for the paper's law).
     zoom = law_bounds
@@ -392,126 +557,92 @@ def study_law(
             zoom = (-reach, 0.0) if law_parameter.value < 0 else (0.0, reach)
     coupling_result = None
     if coupling is not None:
-        coupling_result = stage(f"continuation in c over [{coupling_bounds[0]:.4g}, {coupling_bounds[1]:.4g}]",
-                                lambda: run(coupling, coupling_bounds))
+        coupling_result = stage(Stage.COUPLING_CONTINUATION,
+                                f"continuation in c over [{coupling_bounds[0]:.4g}, {coupling_bounds[1]:.4g}]",
+                                lambda: run(coupling, coupling_bounds)).value
 
     critical: list[CriticalPoint] = []
     for continued_result in (law_result, coupling_result):
         if continued_result is not None:
             critical.extend(critical_points(continued_result))
 
-    law_family: list[tuple[float, ContinuationResult]] = []
-    coupling_family: list[tuple[float, ContinuationResult]] = []
     if coupling is not None and law_parameter is not None:
         coupling_symbol = coupling.symbols[0]
         for fraction in settings.family_couplings:
             c_value = fraction * c0 if c0 else fraction * settings.coupling_floor / 2
-            family = stage(f"continuation in {parameter} at c = {c_value:.4g}",
-                           lambda c_value=c_value: run(law_parameter, zoom, {coupling_symbol: c_value}))
-            if family is not None:
-                law_family.append((c_value, family))
+            stage(Stage.LAW_FAMILY, f"continuation in {parameter} at c = {c_value:.4g}",
+                  lambda c_value=c_value: (c_value, run(law_parameter, zoom, {coupling_symbol: c_value})))
         first = next((c.value for c in critical if c.parameter == law_parameter.name), None)
         scale = abs(first) if first else abs(law_parameter.value)
         sign = -1.0 if law_parameter.value < 0 else 1.0
         for fraction in settings.family_fractions:
             p_value = sign * fraction * scale
             fixed = law_parameter.overrides(p_value)
-            family = stage(f"continuation in c at {parameter} = {p_value:.4g}",
-                           lambda fixed=fixed: run(coupling, coupling_bounds, fixed))
-            if family is not None:
-                coupling_family.append((p_value, family))
+            stage(Stage.COUPLING_FAMILY, f"continuation in c at {parameter} = {p_value:.4g}",
+                  lambda p_value=p_value, fixed=fixed: (p_value, run(coupling, coupling_bounds, fixed)))
 
-    curves: tuple[Curve, ...] = ()
-    contours = None
     if coupling is not None and law_result is not None:
         if settings.two_parameter:
             one = ContinuationProblem(system=system, parameter=law_parameter, bounds=zoom)
-            curves = stage(
-                f"two-parameter continuation of the folds and Hopf points in (c, {parameter})",
-                lambda: curves_of(one, [p for p in law_result.special_points if zoom[0] <= p.value <= zoom[1]], coupling,
-                                  coupling_bounds, settings.continuation),
-            ) or ()
+            stage(Stage.CURVES, f"two-parameter continuation of the folds and Hopf points in (c, {parameter})",
+                  lambda: curves_of(one, [p for p in law_result.special_points if zoom[0] <= p.value <= zoom[1]],
+                                    coupling, coupling_bounds, settings.continuation))
         if settings.grid:
-            contours = stage(
-                f"contours over the (c, {parameter}) plane",
-                lambda: contour_data(problem, law, (COUPLING, np.linspace(*coupling_bounds, settings.grid)),
-                                     (parameter, np.linspace(*zoom, settings.grid)), settings.continuation),
-            )
+            stage(Stage.CONTOURS, f"contours over the (c, {parameter}) plane",
+                  lambda: contour_data(problem, law, (COUPLING, np.linspace(*coupling_bounds, settings.grid)),
+                                       (parameter, np.linspace(*zoom, settings.grid)), settings.continuation,
+                                       engine=settings.engine))
 
     if evaluate is not None and settings.confirmation is not None and critical:
-        confirmed = stage(
-            f"direct simulations around {len(critical)} critical value(s)",
-            lambda: _confirm(problem, law, critical, evaluate, settings.confirmation),
-        )
-        if confirmed is not None:
-            critical = confirmed
+        confirmed = stage(Stage.CONFIRMATION, f"direct simulations around {len(critical)} critical value(s)",
+                          lambda: _confirm(problem, law, critical, evaluate, settings.confirmation))
+        if confirmed.ok:
+            critical = confirmed.value
 
-    floquet_result = None
     if settings.floquet is not None:
-        floquet_result = stage("Floquet multipliers of the full system by shooting",
-                               lambda: floquet(problem, law, settings.floquet))
-    kuramoto = None
+        stage(Stage.FLOQUET, "Floquet multipliers of the full system by shooting",
+              lambda: floquet(problem, law, settings.floquet))
     if trajectory is not None:
-        kuramoto = stage("Kuramoto order parameter, controlled and uncontrolled",
-                         lambda: _kuramoto(problem, law, trajectory))
-
-    return replace(
-        result,
-        law_continuation=law_result,
-        coupling_continuation=coupling_result,
-        law_family=tuple(law_family),
-        coupling_family=tuple(coupling_family),
-        curves=tuple(curves),
-        contours=contours,
-        critical=tuple(critical),
-        floquet=floquet_result,
-        kuramoto=kuramoto,
-        notes=tuple(notes),
-        seconds=time.perf_counter() - started,
-    )
+        stage(Stage.KURAMOTO, "Kuramoto order parameter, controlled and uncontrolled",
+              lambda: _kuramoto(problem, law, trajectory))
+    return done(critical)
 
 
-def _study_network(problem: Problem, law: ControlLaw, index: int, nominal: dict[str, float], parameter: str,
-                   trajectory: TrajectoryFunction | None, stage: Callable, notes: list[str],
-                   started: float) -> LawStudy:
+def _study_network(problem: Problem, law: ControlLaw, trajectory: TrajectoryFunction | None, stage: Callable,
+                   skipped: Callable) -> None:
     """A large network: the closed-form amplitude equations and their r against the simulation.
 
     Symbolic averaging, continuation and shooting grow steeply with N; for a law linear
     in the sensors (mean-field feedback) :mod:`analysis.network` has the averaged
     equations in closed form, and the prediction checked is the Kuramoto order parameter.
     """
-    notes.append(
-        f"{problem.network.size} oscillators: continuation, the (c, k) plane and the Floquet shooting are done for "
-        "small networks only; a law linear in the sensors gets the closed-form averaged amplitude equations "
-        "and their predicted Kuramoto r"
-    )
+    skipped(Stage.ANALYSIS, "simplification, averaging, equilibria and continuation",
+            f"{problem.network.size} oscillators: continuation, the (c, k) plane and the Floquet shooting are done "
+            "for small networks only; a law linear in the sensors gets the closed-form averaged amplitude "
+            "equations and their predicted Kuramoto r")
     function = None if trajectory is None else (lambda candidate: trajectory(problem, candidate))
-    comparison = stage("closed-form averaged amplitude equations and the predicted Kuramoto r",
-                       lambda: compare_order_parameter(problem, law, trajectory_function=function))
-    kuramoto = None
+    stage(Stage.ORDER_PARAMETER, "closed-form averaged amplitude equations and the predicted Kuramoto r",
+          lambda: compare_order_parameter(problem, law, trajectory_function=function))
     if trajectory is not None:
-        kuramoto = stage("Kuramoto order parameter, controlled and uncontrolled",
-                         lambda: _kuramoto(problem, law, trajectory))
-    return LawStudy(index=index, law=law, analysis=None, law_parameter=parameter, nominal=nominal,
-                    order_parameter=comparison, kuramoto=kuramoto, notes=tuple(notes),
-                    seconds=time.perf_counter() - started)
+        stage(Stage.KURAMOTO, "Kuramoto order parameter, controlled and uncontrolled",
+              lambda: _kuramoto(problem, law, trajectory))
 
 
-def _set_up(problem: Problem, law: ControlLaw, names: tuple[str, ...], notes: list[str]):
+def _set_up(problem: Problem, law: ControlLaw, names: tuple[str, ...]):
     """The averaged system with the law parameter and the coupling, either of which may be absent.
 
-    A law parameter the averaged equations do not depend on (a constant law averages
-    out at first order) is noted and left out; the coupling is still continued.
+    Returns ``(system, law parameter or None, coupling or None, why the law parameter is
+    unusable or "")``. A law parameter the averaged equations do not depend on (a constant
+    law averages out at first order) is left out; the coupling is still continued.
     """
     try:
         system, continued = continuation_parameters(problem, law, names)
-        return system, continued[0], (continued[1] if len(continued) > 1 else None)
+        return system, continued[0], (continued[1] if len(continued) > 1 else None), ""
     except ConfigError as error:
         if len(names) < 2:
             raise
-        notes.append(f"no continuation in {names[0]}: {error}")
         system, (coupling,) = continuation_parameters(problem, law, names[1:])
-        return system, None, coupling
+        return system, None, coupling, str(error)
 
 
 def _confirm(problem: Problem, law: ControlLaw, critical: Sequence[CriticalPoint], evaluate: Evaluator,

@@ -28,17 +28,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from crystalbox import ControlLaw, Problem
+from crystalbox.records import json_number
 
 from .averaging import AveragingMethod
 from .bifurcation import MinimallyAugmented
 from .branches import Curve, EndReason, PointKind, SpecialPoint
-from .continuation import (
-    ContinuationProblem,
-    ContinuationSettings,
-    PseudoArclength,
-    continuation,
-    correct_start,
-)
+from .arclength import ContinuationProblem, ContinuationSettings, PseudoArclength, correct_start
+from .continuation import Crystalbox
+from .engine import Engine, continue_equilibria
 from .parameters import ContinuationParameter, continuation_parameters
 
 logger = logging.getLogger(__name__)
@@ -258,10 +255,11 @@ class ContourData:
         return self.states[:, :, self.state_names.index(name)]
 
     def to_json(self) -> dict:
-        """Plain-JSON form (NaN as null)."""
+        """Plain-JSON form (non-finite numbers as in :func:`crystalbox.records.json_number`: ``"nan"``
+        where no stable locked state exists)."""
 
         def clean(a: np.ndarray) -> list:
-            return [[None if not math.isfinite(v) else float(v) for v in row] for row in a]
+            return [[json_number(v) for v in row] for row in a]
 
         return {
             "parameters": list(self.parameters),
@@ -281,6 +279,7 @@ def contour_data(
     settings: ContinuationSettings = ContinuationSettings(),
     *,
     method: AveragingMethod = AveragingMethod.AUTO,
+    engine: Engine | None = None,
 ) -> ContourData:
     """R0, R1, ψ1 (…) of the stable locked state over a (row, column) parameter grid.
 
@@ -293,9 +292,12 @@ def contour_data(
     columns
         ``(name, values)`` of the column parameter, continued along each row, e.g. ``("k", ...)``.
     settings
-        Continuation settings for each row.
+        Tolerances of the corrections at the grid points (and, without ``engine``, the
+        native engine's settings).
     method
         Averaging path.
+    engine
+        The engine continuing each row; by default the native engine with ``settings``.
 
     Returns
     -------
@@ -309,6 +311,7 @@ def contour_data(
         problem, law, (row_name, column_name), method=method
     )
     bounds = (float(column_values.min()), float(column_values.max()))
+    engine = Crystalbox(settings) if engine is None else engine
     d = system.dimension
     n = system.size
     states = np.full((len(row_values), len(column_values), d), np.nan)
@@ -316,7 +319,7 @@ def contour_data(
     for i, row_value in enumerate(row_values):
         one = ContinuationProblem(system=system, parameter=column_parameter, bounds=bounds,
                                   fixed=row_parameter.overrides(row_value))
-        result = continuation(one, settings)
+        result = continue_equilibria(one, engine=engine)
         previous = None
         for j, value in enumerate(column_values):
             found = _stable_states(one, result.branches, float(value), settings)

@@ -1,7 +1,7 @@
 """Benchmark the evaluation bus: round trips, per-candidate overhead, speed-up of 2 workers.
 
 Everything runs on loopback: an embedded router and the dispatcher in this process,
-workers as ``python -m workers.service`` processes (killed on exit).
+workers as ``crystalbox worker`` processes (killed on exit).
 
 1. Round trips per second with the no-op evaluator (one candidate per request), 1 and 2 workers.
 2. Overhead per candidate with the no-op evaluator and batches of ``--batch`` candidates.
@@ -16,8 +16,7 @@ import argparse
 import contextlib
 import dataclasses
 import math
-import subprocess
-import sys
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -26,7 +25,7 @@ from crystalbox import Problem, load_config
 from crystalbox.io.bus import Bus, free_tcp_endpoint
 from crystalbox.corpus import random_laws
 from crystalbox.io.dispatch import Dispatcher, DispatchSettings
-from crystalbox.io.processes import stop_processes
+from crystalbox.io.processes import start_crystalbox, stop_processes
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -40,9 +39,8 @@ def shortened(problem: Problem, periods: int, samples: int) -> Problem:
 @contextlib.contextmanager
 def workers(endpoint: str, count: int, evaluator: str) -> Iterator[list[str]]:
     names = [f"bench-{evaluator}-{i}-{time.monotonic_ns() % 10**6}" for i in range(count)]
-    processes = [subprocess.Popen([sys.executable, "-m", "workers.service", "--connect", endpoint,
-                                   "--worker-id", name, "--evaluator", evaluator], cwd=ROOT,
-                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for name in names]
+    processes = [start_crystalbox(["worker", "--connect", endpoint, "--worker-id", name, "--evaluator", evaluator],
+                                  log=os.devnull) for name in names]
     try:
         yield names
     finally:

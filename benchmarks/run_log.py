@@ -32,11 +32,10 @@ import argparse  # noqa: E402
 import statistics  # noqa: E402
 import tempfile  # noqa: E402
 
-from coordinator import run  # noqa: E402
-from crystalbox import load_config  # noqa: E402
+from coordinator import RunSettings, load_search_config, run  # noqa: E402
 from crystalbox.io.bus import free_tcp_endpoint  # noqa: E402
+from workers import LocalEvaluator  # noqa: E402
 from workers.fast import fast_trajectory  # noqa: E402
-from workers.service import fast_evaluator  # noqa: E402
 
 
 VARIANTS = ("no log", "log", "log + trajectories")
@@ -48,7 +47,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="runs of each variant")
     parser.add_argument("--workers", type=int, default=None, help="as `crystalbox run --workers` (default per core)")
     args = parser.parse_args()
-    config = load_config(args.preset)
+    config = load_search_config(args.preset)
     timings: dict[str, list[float]] = {variant: [] for variant in VARIANTS}
     shares: dict[str, list[float]] = {variant: [] for variant in VARIANTS[1:]}  # log_seconds / wall time
     fronts: set[bytes] = set()
@@ -57,9 +56,10 @@ def main() -> None:
         order = VARIANTS[repeat % 3:] + VARIANTS[:repeat % 3]
         for variant in order:
             with tempfile.TemporaryDirectory() as out:
-                result = run(config, out_dir=out, workers=args.workers, local_evaluator=fast_evaluator,
-                             listen=free_tcp_endpoint(), log=variant != "no log",
-                             trajectory_function=fast_trajectory if variant == "log + trajectories" else None)
+                settings = RunSettings(out_dir=out, workers=args.workers, listen=free_tcp_endpoint(),
+                                       log=variant != "no log")
+                result = run(config, settings, evaluator=LocalEvaluator() if settings.in_process else None,
+                             trajectory=fast_trajectory if variant == "log + trajectories" else None)
                 fronts.add(result.front_json.read_bytes())
                 timings[variant].append(result.seconds)
                 if result.run_log is not None:

@@ -13,9 +13,8 @@ from __future__ import annotations
 import argparse
 import tempfile
 
-from coordinator import run
-from crystalbox import load_config
-from workers.service import fast_evaluator
+from coordinator import RunSettings, load_search_config, run
+from workers import LocalEvaluator
 
 
 def main() -> None:
@@ -27,8 +26,10 @@ def main() -> None:
     args = parser.parse_args()
     for preset in args.presets:
         with tempfile.TemporaryDirectory() as out:
-            result = run(load_config(preset), out_dir=out, workers=args.workers, population=args.population,
-                         generations=args.generations, local_evaluator=fast_evaluator)
+            settings = RunSettings(out_dir=out, workers=args.workers, population=args.population,
+                                   generations=args.generations)
+            result = run(load_search_config(preset), settings,
+                         evaluator=LocalEvaluator() if settings.in_process else None)
         asked = result.evaluations + result.cache_hits
         best = min(member.costs[0] for member in result.front)
         print(

@@ -1,7 +1,7 @@
 """Benchmark the ceiling of one coordinator: dispatch capacity with many synthetic workers.
 
 Everything runs on loopback, as ``crystalbox run`` does it: the dispatcher on the
-embedded router's own session in this process, workers as ``python -m workers.service``
+embedded router's own session in this process, workers as ``crystalbox worker``
 processes (stopped on exit). The machine's cores are shared by the dispatcher and every
 worker, so the figures are what *this* machine sustains, not a network's.
 
@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -31,7 +32,7 @@ from crystalbox import Problem, load_config
 from crystalbox.io.bus import OPEN_BUS, Bus, free_tcp_endpoint
 from crystalbox.corpus import random_laws
 from crystalbox.io.dispatch import Dispatcher, DispatchSettings
-from crystalbox.io.processes import stop_processes
+from crystalbox.io.processes import start_crystalbox, stop_processes
 from workers.service import SLEEP_PER_LAW
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -57,10 +58,9 @@ class Pool:
         stamp = time.monotonic_ns() % 10**6
         while len(self.names) < count:
             name = f"scale-{self.evaluator}-{len(self.names)}-{stamp}"
-            self.processes.append(subprocess.Popen(
-                [sys.executable, "-m", "workers.service", "--connect", self.endpoint, "--worker-id", name,
-                 "--evaluator", self.evaluator, "--bus-config", ""],
-                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL))
+            self.processes.append(start_crystalbox(
+                ["--bus-config", "", "worker", "--connect", self.endpoint, "--worker-id", name,
+                 "--evaluator", self.evaluator], log=os.devnull))
             self.names.append(name)
 
     def close(self) -> None:

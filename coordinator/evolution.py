@@ -9,7 +9,7 @@
     front = evolution.front()
 
 One generation, mu + lambda style (the paper's table ``tab:setup``; every number from
-:class:`~crystalbox.config.GPSettings`)::
+:class:`~coordinator.settings.GPSettings`)::
 
     generation 0:  P = genHalfAndHalf(min_height, max_height) × population; evaluate P
                    P = selNSGA2(P, population)            # ranks and crowding distances
@@ -46,13 +46,14 @@ from typing import Any
 from deap import base, gp, tools
 from deap.algorithms import varOr
 
-from crystalbox import (ControlLaw, Evaluation, GPSettings, Problem, deap_primitive_set, law_from_deap, law_to_deap,
+from crystalbox import (ControlLaw, Evaluation, Problem, deap_primitive_set, law_from_deap, law_to_deap,
                         to_infix)
 from crystalbox.errors import ExpressionError
 from crystalbox.evaluation import costs_of
 from crystalbox.expression import TreeLimits
 
 from .individuals import individual_class
+from .settings import GPSettings
 
 logger = logging.getLogger(__name__)
 

@@ -9,19 +9,23 @@ from collections.abc import Sequence
 import sympy
 
 from crystalbox import law_to_wire, simplified, to_infix
+from crystalbox.records import json_number
 
 from .evolution import Scored
 
 
 def front_records(front: Sequence[Scored]) -> list[dict]:
-    """One plain-data record per member: law (infix), tree (wire form), length, constants, costs, flags."""
+    """One plain-data record per member: law (infix), tree (wire form), length, constants, costs, flags.
+
+    Costs follow :mod:`crystalbox.records` (a non-finite one as ``"nan"``, ``"inf"``, ``"-inf"``).
+    """
     return [
         {
             "law": to_infix(member.law),
             "tree": law_to_wire(member.law),
             "length": member.law.length,
             "constants": dict(member.law.constants),
-            "costs": list(member.costs),
+            "costs": [json_number(cost) for cost in member.costs],
             "flags": list(member.flags),
         }
         for member in front

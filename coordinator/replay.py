@@ -25,23 +25,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from crystalbox import ControlLaw, Evaluation, GPSettings, Problem, law_from_wire
-from crystalbox.io.bus import Bus
-from crystalbox.io.dispatch import publish_front
+from crystalbox import ControlLaw, Evaluation, Problem, law_from_wire
 from crystalbox.errors import CrystalboxError
+from crystalbox.io.bus import Bus
 from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, problem_from_wire, problem_hash
-from crystalbox.io.runlog import (
-    LoggedMessage,
-    LogKind,
-    RunLogError,
-    analysis_log_path,
-    from_number,
-    read_analysis_log,
-    read_log,
-)
+from crystalbox.io.runlog import LoggedMessage, LogKind, RunLogError, analysis_log_path, read_log
+from crystalbox.records import number_from_json
 
 from .evolution import EvolutionSnapshot, check_random_state
-from .runlog import LOG_LIMITS, evaluation_from_fields, member_from_record, plain
+from .publication import publish_front
+from .runlog import LOG_LIMITS, evaluation_from_record, member_from_record, plain
+from .settings import GPSettings
 
 logger = logging.getLogger(__name__)
 
@@ -78,6 +72,7 @@ class RunLog:
     trajectories: tuple[Mapping[str, Any], ...] = ()  # /trajectory records (msgpack, decoded)
     analysis: tuple[Mapping[str, Any], ...] = ()  # /analysis records of analysis.mcap beside the log, if any
     analysis_path: Path | None = None  # that file, if it was there
+    analysis_version: int | None = None  # its format version (1 wrote some non-finite numbers as null)
 
     @property
     def run_id(self) -> str:
@@ -109,14 +104,15 @@ def _complete(messages: Sequence[LoggedMessage]) -> list[LoggedMessage]:
 def _row(record: Mapping[str, Any], evaluations: int, workers: int | None, lost: int) -> GenerationRow:
     where = f"/generation {record.get('generation')}"
     population = record["population"]
-    front = tuple((str(population[i]["infix"]), tuple(from_number(c, where) for c in population[i]["costs"]))
+    front = tuple((str(population[i]["infix"]), tuple(number_from_json(c, where) for c in population[i]["costs"]))
                   for i in record["front"])
     return GenerationRow(
         generation=int(record["generation"]), evaluations=evaluations, asked=int(record["asked"]),
         cache_hits=int(record["cache_hits"]), evaluated=int(record["evaluated"]),
         penalised_unsent=int(record["penalised_unsent"]),
-        best_first_cost=from_number(record["best_first_cost"], where),
-        best_costs=tuple(from_number(c, where) for c in record["best_costs"]), front_size=int(record["front_size"]),
+        best_first_cost=number_from_json(record["best_first_cost"], where),
+        best_costs=tuple(number_from_json(c, where) for c in record["best_costs"]),
+        front_size=int(record["front_size"]),
         seconds=float(record["seconds"]), front=front, workers=workers, workers_lost=lost)
 
 
@@ -168,12 +164,17 @@ def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
         raise RunLogError(f"{path}: malformed message: {error!r}"[:300]) from None
     found = analysis_log_path(path)
     records: tuple[Mapping[str, Any], ...] = ()
+    version = None
     if analysis and found.exists() and found.resolve() != path.resolve():
-        records = read_analysis_log(found)
+        # The analysis service's schema is its own (analysis/log.py): the reader checks the
+        # records against the one stored in the file.
+        beside = read_log(found, LogKind.ANALYSIS, topics=("/analysis",))
+        records, version = tuple(beside.records("/analysis")), beside.version
     return RunLog(path=path, run=messages[0].record, generations=tuple(rows), front=front,
                   messages=tuple(messages), truncated=contents.truncated,
                   trajectories=tuple(m.record for m in messages if m.topic == "/trajectory"),
-                  analysis=records, analysis_path=found if analysis and found.exists() else None)
+                  analysis=records, analysis_path=found if analysis and found.exists() else None,
+                  analysis_version=version)
 
 
 # ----------------------------------------------------------------------------- summaries
@@ -183,10 +184,11 @@ def _cost(value: float) -> str:
     return f"{value:.6g}"
 
 
-def _critical(record: Mapping[str, Any]) -> str:
+def _critical(record: Mapping[str, Any], version: int | None) -> str:
     """``k = 0.25: meaning`` of a critical value (written by the analysis service: read leniently)."""
     try:
-        value = _cost(from_number(record.get("value", record.get("param")), "critical value"))
+        value = _cost(number_from_json(record.get("value", record.get("param")), "critical value",
+                                       legacy_null=version == 1))
     except ValueError:
         value = "?"
     return f"{record.get('parameter', record.get('kind', '?'))} = {value}: {record.get('meaning', '')}"
@@ -226,7 +228,7 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
     lines = [header] + ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in table]
     if log.front is not None:
         lines.append("final front:")
-        lines += [f"  {', '.join(map(_cost, (from_number(c, 'front') for c in m['costs'])))}  {m['law']}"
+        lines += [f"  {', '.join(map(_cost, (number_from_json(c, 'front') for c in m['costs'])))}  {m['law']}"
                   for m in log.front]
     if log.trajectories:
         lines.append(f"trajectories of {len(log.trajectories)} front law(s), {log.trajectories[0]['points']} of "
@@ -235,7 +237,7 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
         lines.append(f"analysis ({log.analysis_path}): {len(log.analysis)} law(s)")
         for record in log.analysis:
             simplified = (record.get("simplified") or {}).get("infix")
-            critical = "; ".join(_critical(c) for c in record.get("critical_values") or ())
+            critical = "; ".join(_critical(c, log.analysis_version) for c in record.get("critical_values") or ())
             lines.append(f"  [{record['status']}] {record['law']['infix']}"
                          + (f" = {simplified}" if simplified else "") + (f"; {critical}" if critical else "")
                          + (f"; report {record['report']}" if record.get("report") else ""))
@@ -280,7 +282,7 @@ def front_publication(log: RunLog, source: FrontSource = FrontSource.REPLAY) -> 
     try:
         problem = problem_from_wire(log.settings["search_problem"])
         laws = [(law_from_wire(record["tree"], problem.primitives, LOG_LIMITS),
-                 [from_number(c, "/front costs") for c in record["costs"]], [str(f) for f in record["flags"]])
+                 [number_from_json(c, "/front costs") for c in record["costs"]], [str(f) for f in record["flags"]])
                 for record in log.front]
     except (CrystalboxError, KeyError, TypeError, ValueError) as error:
         if isinstance(error, RunLogError):
@@ -367,7 +369,7 @@ def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> Resu
         for message in log.messages:
             if message.topic == "/evaluation" and not message.record["cache_hit"]:
                 sent = law_from_wire(message.record["tree"], problem.primitives, LOG_LIMITS)
-                evaluations.append((sent, evaluation_from_fields(sent, message.record, "/evaluation")))
+                evaluations.append((sent, evaluation_from_record(sent, message.record, "/evaluation")))
     except (CrystalboxError, KeyError, IndexError, TypeError, ValueError) as error:
         if isinstance(error, RunLogError):
             raise

@@ -35,16 +35,18 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from crystalbox import ControlLaw, Evaluation, Problem, ProblemConfig, law_from_wire, law_to_wire, to_infix
+from crystalbox import ControlLaw, Evaluation, Problem, law_from_wire, law_to_wire, to_infix
 from crystalbox.io.dispatch import WorkerEvent
 from crystalbox.expression import TreeLimits
 from crystalbox.frequency import kuramoto_order_parameter
 from crystalbox.simulation import IntegrationStatus
 from crystalbox.io.protocol import problem_hash, problem_to_wire
-from crystalbox.io.runlog import CHUNK_SIZE, LOG_FORMAT_VERSION, LogKind, LogWriter, from_number, number, schemas
+from crystalbox.io.runlog import CHUNK_SIZE, LOG_FORMAT_VERSION, LogKind, LogWriter, schemas
+from crystalbox.records import RecordLimits, codec, json_number, number_from_json
 
 from .evolution import EvolutionSnapshot, Scored
 from .front import front_records
+from .settings import SearchConfig
 
 logger = logging.getLogger(__name__)
 
@@ -52,8 +54,11 @@ PACKAGES = ("crystalbox", "deap", "numpy", "scipy", "numba", "sympy", "eclipse-z
 # Logged laws are re-read with the limits the search itself used for unsent laws: the log
 # holds laws beyond the problem's tree limits too (penalised, never sent).
 LOG_LIMITS = TreeLimits(max_nodes=10**9, max_height=10**6, max_bytes=10**12)
+# A log is this program's own output, not a peer's: its records are bounded only loosely.
+RECORD_LIMITS = RecordLimits(max_items=10**7, max_text=10**7, max_name=10**5)
 
-SCHEMAS = schemas(LogKind.RUN)  # by topic, as stored in run.mcap (crystalbox.io.runlog.CHANNELS)
+SCHEMAS = schemas()  # by topic, as stored in run.mcap (crystalbox.io.runlog.RUN_CHANNELS)
+EVALUATION = codec(Evaluation)  # the /evaluation fields and a member's evaluation
 
 # ------------------------------------------------------------------------------ codecs
 
@@ -67,68 +72,34 @@ def plain(value: object) -> object:
     if isinstance(value, (tuple, list)):
         return [plain(item) for item in value]
     if isinstance(value, float):
-        return number(value)
+        return json_number(value)
     return value
 
 
-def evaluation_fields(evaluation: Evaluation) -> dict:
-    """The evaluation's fields (the law's returned constants included) as JSON data."""
-    return {
-        "constants": dict(evaluation.law.constants),
-        "costs": [number(c) for c in evaluation.costs],
-        "omega": [number(w) for w in evaluation.omega],
-        "amplitude": [number(a) for a in evaluation.amplitude],
-        "flags": list(evaluation.flags), "penalty": evaluation.penalty,
-        "penalty_message": evaluation.penalty_message, "steps": evaluation.steps, "rhs_calls": evaluation.rhs_calls,
-    }
-
-
-def evaluation_from_fields(law: ControlLaw, fields: Mapping[str, Any], where: str) -> Evaluation:
-    """The :class:`Evaluation` of ``law`` (the tree sent) from :func:`evaluation_fields` data.
+def evaluation_from_record(law: ControlLaw, record: Mapping[str, Any], where: str) -> Evaluation:
+    """The :class:`Evaluation` of ``law`` (the tree sent) from a record holding its fields (:data:`EVALUATION`).
 
     Raises
     ------
-    ValueError, TypeError, KeyError
-        On malformed data.
+    crystalbox.records.RecordError
+        A ``ValueError`` naming the path of the first malformed field.
     """
-    def floats(name: str) -> tuple[float, ...]:
-        return tuple(from_number(v, f"{where}.{name}") for v in fields[name])
-
-    def text(value: object, name: str) -> str | None:
-        if value is not None and not isinstance(value, str):
-            raise ValueError(f"{where}.{name}: expected a string or null")
-        return value
-
-    flags = fields["flags"]
-    if not isinstance(flags, list) or not all(isinstance(f, str) for f in flags):
-        raise ValueError(f"{where}.flags: expected a list of strings")
-    steps, rhs_calls = fields["steps"], fields["rhs_calls"]
-    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (steps, rhs_calls)):
-        raise ValueError(f"{where}: steps and rhs_calls must be integers")
-    constants = fields["constants"]
-    if not isinstance(constants, dict):
-        raise ValueError(f"{where}.constants: expected a map")
-    return Evaluation(law=law.with_constants({str(k): from_number(v, f"{where}.constants") for k, v in
-                                              constants.items()}),
-                      omega=floats("omega"), amplitude=floats("amplitude"), costs=floats("costs"),
-                      flags=tuple(flags), penalty=text(fields["penalty"], "penalty"),
-                      penalty_message=text(fields["penalty_message"], "penalty_message"), steps=steps,
-                      rhs_calls=rhs_calls)
+    return EVALUATION.from_record(record, where, limits=RECORD_LIMITS, law=law)
 
 
 def member_record(scored: Scored) -> dict:
     """A population member: infix, tree (the scored law), the costs NSGA-II used, the evaluation or null."""
     return {"infix": to_infix(scored.law), "tree": law_to_wire(scored.law),
-            "costs": [number(c) for c in scored.costs],
-            "evaluation": None if scored.evaluation is None else evaluation_fields(scored.evaluation)}
+            "costs": [json_number(c) for c in scored.costs],
+            "evaluation": None if scored.evaluation is None else EVALUATION.to_record(scored.evaluation)}
 
 
 def member_from_record(record: Mapping[str, Any], problem: Problem, where: str) -> Scored:
     """The inverse of :func:`member_record`, validated against the problem's primitives."""
     law = law_from_wire(record["tree"], problem.primitives, LOG_LIMITS)
-    costs = tuple(from_number(c, f"{where}.costs") for c in record["costs"])
+    costs = tuple(number_from_json(c, f"{where}.costs") for c in record["costs"])
     fields = record["evaluation"]
-    evaluation = None if fields is None else evaluation_from_fields(law, fields, f"{where}.evaluation")
+    evaluation = None if fields is None else evaluation_from_record(law, fields, f"{where}.evaluation")
     # The evaluation's law is the scored law itself (Evolution.tell scores evaluation.law).
     return Scored(law=law if evaluation is None else evaluation.law, costs=costs, evaluation=evaluation)
 
@@ -151,7 +122,7 @@ def versions() -> dict[str, str | None]:
     return found
 
 
-def run_record(config: ProblemConfig, problem: Problem, *, run_id: str, config_toml: str | None,
+def run_record(config: SearchConfig, problem: Problem, *, run_id: str, config_toml: str | None,
                resumed_from: Mapping[str, Any] | None) -> dict:
     """The /run message: configuration as given and resolved, versions, seed, host."""
     return {
@@ -179,8 +150,8 @@ def generation_record(*, generation: int, asked: int, cache_hits: int, evaluated
     best = [min(member.costs[j] for member in population) for j in range(n_costs)]
     return {
         "generation": generation, "asked": asked, "cache_hits": cache_hits, "evaluated": evaluated,
-        "penalised_unsent": penalised_unsent, "best_first_cost": number(best[0]) if best else "nan",
-        "best_costs": [number(b) for b in best], "front_size": len(front), "seconds": seconds,
+        "penalised_unsent": penalised_unsent, "best_first_cost": json_number(best[0]) if best else "nan",
+        "best_costs": [json_number(b) for b in best], "front_size": len(front), "seconds": seconds,
         "workers": workers, "population": [member_record(member) for member in population],
         "front": [index[id(member)] for member in front],
         "evolution": snapshot_record(snapshot),
@@ -191,7 +162,7 @@ def evaluation_record(*, generation: int, candidate: int, sent: ControlLaw, eval
                       cache_hit: bool) -> dict:
     """The /evaluation message: the law as sent (the cache key) and what came back."""
     return {"generation": generation, "candidate": candidate, "tree": law_to_wire(sent), "infix": to_infix(sent),
-            "cache_hit": cache_hit, **evaluation_fields(evaluation)}
+            "cache_hit": cache_hit, **EVALUATION.to_record(evaluation)}
 
 
 def worker_record(event: WorkerEvent, generation: int | None) -> dict:
@@ -240,7 +211,7 @@ def trajectory_records(*, run_id: str, index: int, law: ControlLaw, trajectory: 
         r = np.full(len(t), np.nan)
 
     def record(keep: np.ndarray, as_json: bool) -> dict:
-        convert = number if as_json else float
+        convert = json_number if as_json else float
         def column(values: np.ndarray) -> list:
             return [convert(v) for v in values[keep].tolist()]
         return {"run_id": run_id, "index": index, "law": to_infix(law), "tree": law_to_wire(law),
@@ -300,6 +271,7 @@ class RunLogWriter(LogWriter):
         self.flush()
 
 
-__all__ = ["CHUNK_SIZE", "LOG_FORMAT_VERSION", "RunLogWriter", "SCHEMAS", "TrajectoryLike", "evaluation_record",
+__all__ = ["CHUNK_SIZE", "EVALUATION", "LOG_FORMAT_VERSION", "RunLogWriter", "SCHEMAS", "TrajectoryLike",
+           "evaluation_from_record", "evaluation_record",
            "front_records", "generation_record", "run_record", "subsample_indices", "trajectory_records",
            "worker_record"]

@@ -14,9 +14,10 @@ import difflib
 import enum
 import math
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 from .errors import ConfigError
@@ -29,64 +30,20 @@ from .simulation import Integrator, KernelSettings, SimulationSettings
 from .topology import Distribution, CouplingForm, Normalisation, Topology, adjacency, coupling_matrix, draw
 
 
-class TreeGeneration(enum.StrEnum):
-    HALF_AND_HALF = "half_and_half"
-
-
-class MultiObjectiveAlgorithm(enum.StrEnum):
-    NSGA2 = "nsga2"
-
-
-class ParentSelection(enum.StrEnum):
-    TOURNAMENT = "tournament"
-
-
-class Breeding(enum.StrEnum):
-    VAR_OR = "var_or"
-
-
-class Crossover(enum.StrEnum):
-    ONE_POINT = "one_point"
-
-
-class Mutation(enum.StrEnum):
-    UNIFORM = "uniform"
-
-
-@dataclass(frozen=True, slots=True, kw_only=True)
-class GPSettings:
-    """The genetic-programming setup (the paper's table ``tab:setup``)."""
-
-    seed: int
-    population: int = 500
-    generations: int = 20
-    algorithm: MultiObjectiveAlgorithm = MultiObjectiveAlgorithm.NSGA2
-    tree_generation: TreeGeneration = TreeGeneration.HALF_AND_HALF
-    min_height: int = 1
-    max_height: int = 4
-    selection: ParentSelection = ParentSelection.TOURNAMENT
-    tournament_size: int = 2
-    breeding: Breeding = Breeding.VAR_OR
-    crossover: Crossover = Crossover.ONE_POINT
-    crossover_probability: float = 0.5
-    crossover_max_height: int = 20
-    mutation: Mutation = Mutation.UNIFORM
-    mutation_probability: float = 0.2
-    mutation_max_height: int = 20
-    constant_optimizer: ConstantOptimizer = ConstantOptimizer.LEASTSQ
-    initial_constant: float = 1.0
-    constant_budget: int = 20  # simulations per candidate law that uses constants
-    constant_lower: float = -10.0  # the bounded optimiser's search interval
-    constant_upper: float = 10.0
-    target: float | None = None  # stop early once the best first cost is <= target
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ProblemConfig:
-    """A whole configuration: the evaluation problem and the GP that searches it."""
+    """A whole configuration as the core reads it: the evaluation problem, and ``[gp]`` for the search.
+
+    The search's own settings (population, operators, seed) are the coordinator's
+    concern: ``[gp]`` is kept here as read (``gp_table``) and validated by
+    :func:`coordinator.settings.search_config`, which also rejects its unknown keys. What
+    the workers need of it is read here: the constant fit (``[gp].constant_*`` and
+    ``initial_constant``), which :func:`search_problem` puts into the problem.
+    """
 
     problem: Problem
-    gp: GPSettings
+    constant_fit: ConstantFit = ConstantFit(optimizer=ConstantOptimizer.LEASTSQ)
+    gp_table: Mapping[str, Any] = dataclasses.field(default_factory=lambda: MappingProxyType({}))
     description: str = ""
 
 
@@ -101,7 +58,11 @@ def _show(value: object) -> str:
 
 
 class _Table:
-    """One TOML table being read: every key must be taken exactly once."""
+    """One TOML table being read: every key must be taken exactly once.
+
+    Public as :data:`ConfigTable` for the services' own tables (``[gp]`` in
+    :mod:`coordinator.settings`), so that their messages read like the core's.
+    """
 
     def __init__(self, data: object, path: str) -> None:
         if not isinstance(data, dict):
@@ -195,6 +156,9 @@ class _Table:
                 raise ConfigError(f"{self.key(name)}[{i}] must be a list of {size} numbers, got {_show(row)}")
             rows.append(tuple(_number(item, f"{self.key(name)}[{i}][{j}]") for j, item in enumerate(row)))
         return tuple(rows)
+
+
+ConfigTable = _Table
 
 
 def _number(value: object, key: str, check: Callable[[float], str | None] | None = None) -> float:
@@ -454,51 +418,20 @@ def _limits(root: _Table) -> TreeLimits:
     return limits
 
 
-def _gp(root: _Table) -> GPSettings:
-    table = root.table("gp")
-    seed = table.integer("seed")
-    settings = GPSettings(
-        seed=seed,
-        population=table.integer("population", 500, minimum=2),
-        generations=table.integer("generations", 20, minimum=0),
-        algorithm=table.choice("algorithm", MultiObjectiveAlgorithm, MultiObjectiveAlgorithm.NSGA2),
-        tree_generation=table.choice("tree_generation", TreeGeneration, TreeGeneration.HALF_AND_HALF),
-        min_height=table.integer("min_height", 1, minimum=0),
-        max_height=table.integer("max_height", 4, minimum=0),
-        selection=table.choice("selection", ParentSelection, ParentSelection.TOURNAMENT),
-        tournament_size=table.integer("tournament_size", 2, minimum=1),
-        breeding=table.choice("breeding", Breeding, Breeding.VAR_OR),
-        crossover=table.choice("crossover", Crossover, Crossover.ONE_POINT),
-        crossover_probability=table.number("crossover_probability", 0.5, check=_probability),
-        crossover_max_height=table.integer("crossover_max_height", 20, minimum=0),
-        mutation=table.choice("mutation", Mutation, Mutation.UNIFORM),
-        mutation_probability=table.number("mutation_probability", 0.2, check=_probability),
-        mutation_max_height=table.integer("mutation_max_height", 20, minimum=0),
-        constant_optimizer=table.choice("constant_optimizer", ConstantOptimizer, ConstantOptimizer.LEASTSQ),
-        initial_constant=table.number("initial_constant", 1.0),
-        constant_budget=table.integer("constant_budget", 20, minimum=1),
-        constant_lower=table.number("constant_lower", -10.0),
-        constant_upper=table.number("constant_upper", 10.0),
-        target=table.optional_number("target"),
-    )
-    if settings.max_height < settings.min_height:
-        raise ConfigError(f"gp.max_height must be >= gp.min_height ({settings.min_height}), got {settings.max_height}")
-    if not settings.constant_lower < settings.constant_upper:
-        raise ConfigError(f"gp.constant_upper must be > gp.constant_lower ({settings.constant_lower}), "
-                          f"got {settings.constant_upper}")
-    if settings.crossover_probability + settings.mutation_probability > 1:
-        raise ConfigError(
-            "gp.crossover_probability + gp.mutation_probability must be <= 1 (varOr picks one of them), got "
-            f"{settings.crossover_probability} + {settings.mutation_probability}"
-        )
-    table.finish()
-    return settings
+#: The keys of ``[gp]`` that the core reads: the workers' constant fit. The others are the search's.
+CONSTANT_FIT_KEYS = ("constant_optimizer", "initial_constant", "constant_budget", "constant_lower", "constant_upper")
 
 
-def constant_fit(gp: GPSettings) -> ConstantFit:
-    """The worker-side constant fit that ``[gp]`` asks for."""
-    return ConstantFit(optimizer=gp.constant_optimizer, initial=gp.initial_constant, budget=gp.constant_budget,
-                       lower=gp.constant_lower, upper=gp.constant_upper)
+def _constant_fit(gp: _Table) -> ConstantFit:
+    """``[gp]``'s constant fit (its other keys are left to the coordinator, unread)."""
+    optimizer = gp.choice("constant_optimizer", ConstantOptimizer, ConstantOptimizer.LEASTSQ)
+    initial = gp.number("initial_constant", 1.0)
+    budget = gp.integer("constant_budget", 20, minimum=1)
+    lower = gp.number("constant_lower", -10.0)
+    upper = gp.number("constant_upper", 10.0)
+    if not lower < upper:
+        raise ConfigError(f"gp.constant_upper must be > gp.constant_lower ({lower}), got {upper}")
+    return ConstantFit(optimizer=optimizer, initial=initial, budget=budget, lower=lower, upper=upper)
 
 
 def search_problem(config: ProblemConfig) -> Problem:
@@ -507,11 +440,14 @@ def search_problem(config: ProblemConfig) -> Problem:
     ``config.problem`` itself keeps :attr:`ConstantOptimizer.NONE`, so that scoring given
     laws (``crystalbox evaluate``) uses their constants as written.
     """
-    return dataclasses.replace(config.problem, constant_fit=constant_fit(config.gp))
+    return dataclasses.replace(config.problem, constant_fit=config.constant_fit)
 
 
 def parse_config(data: dict, *, name: str = "problem") -> ProblemConfig:
     """Validate a parsed TOML document (a dict) into a :class:`ProblemConfig`.
+
+    ``[gp]`` is checked only for its constant fit here; ``coordinator.settings.search_config``
+    validates the rest of it for a search.
 
     Raises
     ------
@@ -534,9 +470,11 @@ def parse_config(data: dict, *, name: str = "problem") -> ProblemConfig:
         objectives=_objectives(root),
         limits=_limits(root),
     )
-    gp_settings = _gp(root)
+    gp = root.table("gp")
+    fit = _constant_fit(gp)
     root.finish()
-    return ProblemConfig(problem=problem, gp=gp_settings, description=description)
+    return ProblemConfig(problem=problem, constant_fit=fit, gp_table=MappingProxyType(dict(gp.data)),
+                         description=description)
 
 
 def load_config(path: str | Path) -> ProblemConfig:

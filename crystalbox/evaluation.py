@@ -31,6 +31,7 @@ from .expression import ControlLaw, law_series
 from .frequency import FrequencyMeasure, amplitudes, kuramoto_order_parameter, observed_frequencies, transient_start
 from .model import OscillatorNetwork, sensor_readout
 from .problem import TRAJECTORY_COSTS, CostKind, Problem
+from .records import Array, FittedConstants, Integer, Nullable, Number, Text, record_field
 from .simulation import IntegrationStatus, SimulationSettings, Trajectory, simulate
 
 logger = logging.getLogger(__name__)
@@ -47,17 +48,24 @@ class Evaluation:
 
     ``omega`` is NaN and ``amplitude`` NaN where they could not be measured; ``penalty``
     is None for a regular result, else a reason code with ``penalty_message``.
+
+    The field declarations are the record's one definition (:mod:`crystalbox.records`):
+    the bus (:class:`crystalbox.io.protocol.CandidateResult`), the run log's /evaluation
+    and its JSON Schema, and ``crystalbox evaluate --json`` are derived from them. The
+    order is the order on the bus (a positional array); ``law`` travels as its
+    constants, since the receiver sent the tree. A new field goes here, and only here.
     """
 
-    law: ControlLaw
-    omega: tuple[float, ...]
-    amplitude: tuple[float, ...]
-    costs: tuple[float, ...]
-    flags: tuple[str, ...]
-    penalty: str | None
-    penalty_message: str | None
-    steps: int
-    rhs_calls: int
+    costs: tuple[float, ...] = record_field(Array(Number()), description="the problem's costs, in order")
+    omega: tuple[float, ...] = record_field(Array(Number()), description="observed frequency per oscillator")
+    amplitude: tuple[float, ...] = record_field(Array(Number()), description="amplitude per oscillator")
+    flags: tuple[str, ...] = record_field(Array(Text(name=True)), description="quenched:j, no_frequency:j, ...")
+    penalty: str | None = record_field(Nullable(Text(name=True)), description="penalty reason code, or null")
+    penalty_message: str | None = record_field(Nullable(Text()))
+    steps: int = record_field(Integer(minimum=0), description="integrator steps")
+    rhs_calls: int = record_field(Integer(minimum=0), description="right-hand side evaluations")
+    law: ControlLaw = record_field(FittedConstants(), key="constants",
+                                   description="the law's constants as returned (fitted)")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

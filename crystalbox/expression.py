@@ -14,6 +14,10 @@ Decoding checks every token against a :class:`~crystalbox.primitives.Primitives`
 arities, and :class:`TreeLimits`, and raises :class:`~crystalbox.errors.ExpressionError`
 (a ``ValueError``) naming the problem. Nothing read from the network or a file is ever
 passed to ``eval`` or ``pickle``: formulas typed by users are read with :mod:`ast`.
+
+Every evaluator and printer here (scalar, numpy, sympy, infix, LaTeX, the infix parser)
+is derived from the registry :data:`crystalbox.primitives.FUNCTIONS`; none names a
+primitive itself.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import sympy
 from deap import gp
 
 from .errors import ExpressionError
-from .primitives import FUNCTIONS, Primitives
+from .primitives import ATOM, FUNCTIONS, Primitives
 
 Token = str | float
 
@@ -302,53 +306,88 @@ def _subtrees(tokens: Sequence[Token]) -> list[tuple]:
     return stack[0]
 
 
-_PRECEDENCE = {"add": 1, "sub": 1, "mul": 2, "neg": 3}
-_ATOM = 4
+_NEGATIVE_LITERAL = 3  # a literal written with a minus binds like unary minus
 
 
 def _precedence(node: tuple) -> int:
     token = node[0]
     if isinstance(token, float):
-        return 3 if token < 0 or (token == 0 and math.copysign(1, token) < 0) else _ATOM
-    return _PRECEDENCE.get(token, _ATOM)
+        return _NEGATIVE_LITERAL if token < 0 or (token == 0 and math.copysign(1, token) < 0) else ATOM
+    return FUNCTIONS[token].precedence if token in FUNCTIONS else ATOM
 
 
-def _infix(node: tuple) -> str:
+def _printed(node: tuple, leaf: Callable[[Token], str], operator: Callable[..., str],
+             call: Callable[..., str], parenthesised: Callable[[str], str]) -> str:
+    """A tree printed by the registry's rules; infix and LaTeX differ only in the callables.
+
+    ``operator(function, operands)`` joins operands already parenthesised by precedence,
+    ``call(function, operands)`` prints call notation, ``leaf`` prints a terminal.
+    """
     token = node[0]
-    if isinstance(token, float):
-        return repr(token)
     if len(node) == 1:
-        return token
-    args = node[1:]
-
-    def wrapped(child: tuple, minimum: int) -> str:
-        text = _infix(child)
-        return f"({text})" if _precedence(child) < minimum else text
-
-    if token in ("add", "sub", "mul"):
-        level = _PRECEDENCE[token]
-        # The right operand of an operator of equal precedence is parenthesised so that
-        # printing and parsing give back the same tree (a + (b + c) stays that shape).
-        joiner = "*" if token == "mul" else f" {FUNCTIONS[token].symbol} "
-        return f"{wrapped(args[0], level)}{joiner}{wrapped(args[1], level + 1)}"
-    if token == "neg":
-        child = args[0]
-        text = _infix(child)
+        return leaf(token)
+    function = FUNCTIONS[token]
+    texts = [_printed(child, leaf, operator, call, parenthesised) for child in node[1:]]
+    if function.infix is None:
+        return call(function, texts)
+    level = function.precedence
+    if function.arity == 1:
+        child = node[1]
         # "-2.5" would read back as a literal and "--x" is hard to read: parenthesise both.
-        return f"-({text})" if _precedence(child) <= 3 or isinstance(child[0], float) else f"-{text}"
-    return f"{token}({', '.join(_infix(a) for a in args)})"
+        wrap = _precedence(child) <= level or isinstance(child[0], float)
+        return operator(function, [parenthesised(texts[0]) if wrap else texts[0]])
+    # The right operand of an operator of equal precedence is parenthesised so that
+    # printing and parsing give back the same tree (a + (b + c) stays that shape).
+    minimums = (level, level + 1)
+    return operator(function, [parenthesised(text) if _precedence(child) < minimum else text
+                               for child, text, minimum in zip(node[1:], texts, minimums, strict=True)])
+
+
+def _infix_operator(function, operands: list[str]) -> str:
+    return function.infix + operands[0] if function.arity == 1 else function.infix.join(operands)
 
 
 def to_infix(law: ControlLaw) -> str:
-    """The law as a formula that :func:`parse_infix` reads back into the same tree."""
-    return _infix(_subtrees(law.tokens))
+    """The law as a formula that :func:`parse_infix` reads back into the same tree.
+
+    Operators print with their registry spelling (``+``, ``-``, ``*``, unary ``-``),
+    every other primitive in call notation ``name(a, b)``.
+    """
+    return _printed(
+        _subtrees(law.tokens),
+        leaf=lambda token: repr(token) if isinstance(token, float) else token,
+        operator=_infix_operator,
+        call=lambda function, operands: f"{function.name}({', '.join(operands)})",
+        parenthesised=lambda text: f"({text})",
+    )
 
 
+def law_latex(law: ControlLaw) -> str:
+    """LaTeX of the law as written (no simplification), from the registry's templates.
+
+    Sensors are typeset as in the paper (:func:`latex_name`); the tree's shape is kept,
+    with parentheses where precedence needs them, so ``-xdot0*exp(exp(k) + cos(k))``
+    becomes ``-\\dot{x}_{0} e^{e^{k} + \\cos\\left(k\\right)}``.
+    """
+    def leaf(token: Token) -> str:
+        return repr(token) if isinstance(token, float) else latex_name(token)
+
+    return _printed(
+        _subtrees(law.tokens),
+        leaf=leaf,
+        operator=lambda function, operands: function.latex.format(*operands),
+        call=lambda function, operands: function.latex.format(*operands),
+        parenthesised=lambda text: rf"\left({text}\right)",
+    )
+
+
+# How Python spells each operator; which of them are primitives is the registry's business.
 _OPERATOR_SYMBOLS = {
-    ast.Div: "/", ast.FloorDiv: "//", ast.Mod: "%", ast.Pow: "**", ast.MatMult: "@", ast.LShift: "<<",
-    ast.RShift: ">>", ast.BitOr: "|", ast.BitXor: "^", ast.BitAnd: "&", ast.UAdd: "unary +", ast.Not: "not",
-    ast.Invert: "~",
+    ast.Add: "+", ast.Sub: "-", ast.Mult: "*", ast.Div: "/", ast.FloorDiv: "//", ast.Mod: "%", ast.Pow: "**",
+    ast.MatMult: "@", ast.LShift: "<<", ast.RShift: ">>", ast.BitOr: "|", ast.BitXor: "^", ast.BitAnd: "&",
+    ast.USub: "-", ast.UAdd: "+", ast.Not: "not", ast.Invert: "~",
 }
+_OPERATORS = {(f.symbol, f.arity): f.name for f in FUNCTIONS.values() if f.infix is not None}
 
 
 def _is_number(node: ast.AST) -> bool:
@@ -365,8 +404,9 @@ def parse_infix(
 ) -> ControlLaw:
     """Read a formula typed by a user (``"-xdot0*exp(exp(k)+cos(k))"``) into a law.
 
-    ``+ - *`` map to ``add sub mul``, unary ``-`` to ``neg``, ``f(a, …)`` to the function
-    ``f`` of the primitive set. A minus written directly before a number is part of the
+    ``+ - *`` map to ``add sub mul``, unary ``-`` to ``neg`` (the registry's operators),
+    ``f(a, …)`` to the function ``f`` of the primitive set (``tanh(xdot0)``,
+    ``pdiv(xdot0, xdot1)``). A minus written directly before a number is part of the
     number: ``-26*xdot0`` is ``mul(-26.0, xdot0)`` (length 3) while ``-(26)*xdot0`` is
     ``mul(neg(26.0), xdot0)``. The
     tree keeps the shape the formula has as written, so its length is
@@ -387,7 +427,6 @@ def parse_infix(
         raise _fail(f"cannot parse {formula!r:.80}: {getattr(error, 'msg', error)}") from None
 
     tokens: list[Token] = []
-    binary = {ast.Add: "add", ast.Sub: "sub", ast.Mult: "mul"}
 
     def need(name: str, shown: str) -> None:
         if name not in primitives.functions:
@@ -396,22 +435,21 @@ def parse_infix(
     def visit(node: ast.AST, height: int) -> None:
         if height > limits.max_height:
             raise _fail(f"formula is nested deeper than the limit of {limits.max_height}")
-        if isinstance(node, ast.BinOp) and type(node.op) in binary:
-            name = binary[type(node.op)]
-            need(name, f"operator {FUNCTIONS[name].symbol!r}")
-            tokens.append(name)
-            visit(node.left, height + 1)
-            visit(node.right, height + 1)
-        elif isinstance(node, (ast.BinOp, ast.UnaryOp)) and not isinstance(node.op, ast.USub):
+        if isinstance(node, (ast.BinOp, ast.UnaryOp)):
+            unary = isinstance(node, ast.UnaryOp)
             symbol = _OPERATOR_SYMBOLS.get(type(node.op), type(node.op).__name__)
-            raise _fail(f"operator {symbol!r} is not in the function set: {', '.join(primitives.functions)}")
-        elif isinstance(node, ast.UnaryOp):
-            operand = node.operand
-            if _is_number(operand) and (operand.lineno, operand.col_offset) == (node.lineno, node.col_offset + 1):
-                tokens.append(-_check_number(operand.value, "number"))
-            else:
-                need("neg", "unary '-'")
-                tokens.append("neg")
+            shown = f"unary {symbol!r}" if unary else f"operator {symbol!r}"
+            name = _OPERATORS.get((symbol, 1 if unary else 2))
+            if name is None:
+                raise _fail(f"{shown} is not in the function set: {', '.join(primitives.functions)}")
+            if unary and symbol == "-" and _is_number(node.operand) and (
+                (node.operand.lineno, node.operand.col_offset) == (node.lineno, node.col_offset + 1)
+            ):
+                tokens.append(-_check_number(node.operand.value, "number"))  # "-26": a literal, not neg(26)
+                return
+            need(name, shown)
+            tokens.append(name)
+            for operand in (node.operand,) if unary else (node.left, node.right):
                 visit(operand, height + 1)
         elif isinstance(node, ast.Call):
             if not isinstance(node.func, ast.Name) or node.keywords:
@@ -462,7 +500,7 @@ def to_sympy(law: ControlLaw, *, substitute_constants: bool = False) -> sympy.Ex
         if isinstance(token, str) and token in FUNCTIONS:
             function = FUNCTIONS[token]
             args = [stack.pop() for _ in range(function.arity)]
-            stack.append(function.to_sympy(*args))
+            stack.append(function.symbolic(*args))
         else:
             stack.append(leaf(token))
     return stack[0]
@@ -495,9 +533,9 @@ def to_latex(expression: sympy.Expr) -> str:
 def law_function(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Callable[[Sequence[float]], float]:
     """A Python callable ``u(values)`` reading sensor ``name`` from ``values[sensor_positions[name]]``.
 
-    Built by walking the tokens once (no ``eval``). It uses :mod:`math`, so it raises
-    ``OverflowError`` or ``ValueError`` where the law leaves the floats; ``mul`` of two
-    huge numbers can still return ``inf`` silently, so callers check the result.
+    Built by walking the tokens once (no ``eval``) from the registry's scalar forms. Where
+    the law leaves the floats it returns ±inf or NaN as IEEE arithmetic (and the kernel)
+    does, without raising, so callers check the result.
     """
     values = law.constant_values
     stack: list[Callable] = []
@@ -507,18 +545,12 @@ def law_function(law: ControlLaw, sensor_positions: Mapping[str, int]) -> Callab
         elif token in FUNCTIONS:
             function = FUNCTIONS[token]
             args = [stack.pop() for _ in range(function.arity)]
-            stack.append(_function_node(function.evaluate, args))
+            stack.append(_function_node(function.scalar, args))
         elif token in values:
             stack.append(_constant_node(values[token]))
         else:
             stack.append(_sensor_node(sensor_positions[token]))
     return stack[0]
-
-
-_SERIES_FUNCTIONS: dict[str, Callable[..., np.ndarray]] = {
-    "add": np.add, "sub": np.subtract, "mul": np.multiply, "neg": np.negative,
-    "sin": np.sin, "cos": np.cos, "exp": np.exp,
-}
 
 
 def law_series(law: ControlLaw, sensors: Mapping[str, np.ndarray], length: int) -> np.ndarray:
@@ -546,7 +578,7 @@ def law_series(law: ControlLaw, sensors: Mapping[str, np.ndarray], length: int) 
                 stack.append(np.full(length, token))
             elif token in FUNCTIONS:
                 args = [stack.pop() for _ in range(FUNCTIONS[token].arity)]
-                stack.append(_SERIES_FUNCTIONS[token](*args))
+                stack.append(FUNCTIONS[token].array(*args))
             elif token in values:
                 stack.append(np.full(length, values[token]))
             else:

@@ -1,11 +1,15 @@
-"""Workers: processes that evaluate candidate laws sent over the bus.
+"""Workers: processes that evaluate candidate laws sent over the bus, and the same evaluation in process.
 
-They import :mod:`crystalbox` only. Today this package holds the fast evaluator: the
-compiled kernel (:mod:`workers.kernel`) and :class:`~workers.fast.FastEvaluator`.
+They import :mod:`crystalbox` only. The compiled kernel (:mod:`workers.kernel`) behind
+:class:`~workers.fast.FastEvaluator`; :class:`~workers.local.LocalEvaluator`, the
+in-process :class:`crystalbox.evaluator.Evaluator`; the worker process
+(:mod:`workers.service`, started as ``crystalbox worker``).
 """
 
 from .fast import DENSE_MAX_SIZE, FastEvaluator, NetworkArrays, Program, compile_program, network_arrays, warm_up
+from .local import LocalEvaluator, fast_evaluator
 
 __all__ = [
-    "DENSE_MAX_SIZE", "FastEvaluator", "NetworkArrays", "Program", "compile_program", "network_arrays", "warm_up",
+    "DENSE_MAX_SIZE", "FastEvaluator", "LocalEvaluator", "NetworkArrays", "Program", "compile_program",
+    "fast_evaluator", "network_arrays", "warm_up",
 ]

@@ -9,7 +9,6 @@ two evaluators differ only in how they integrate.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -57,13 +56,11 @@ class Program:
 
 
 def _fold(name: str, values: list[float]) -> float:
-    """A function of constants, computed once as the kernel would compute it each call."""
-    try:
-        return float(FUNCTIONS[name].evaluate(*values))
-    except OverflowError:  # math.exp past e^709; the kernel's exp gives inf there
-        return math.inf
-    except ValueError:  # math.sin/cos of ±inf; the kernel gives NaN
-        return math.nan
+    """A function of constants, computed once as the kernel would compute it each call.
+
+    The registry's scalar forms return ±inf/NaN where the kernel's do (never raise).
+    """
+    return float(FUNCTIONS[name].scalar(*values))
 
 
 # Up to this many oscillators the coupling is the dense N × 2N product; above it the

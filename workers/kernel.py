@@ -5,6 +5,16 @@ the control law is not compiled, it is a small stack program (opcodes, arguments
 constant table) that the right-hand side interprets at each call, and the network comes
 in as arrays (N oscillators, any coupling).
 
+Control law
+    :func:`control_value` switches on the opcodes of the primitive registry
+    (:data:`crystalbox.primitives.FUNCTIONS`, each entry's ``opcode`` and ``kernel``
+    expression). Its source is generated from the registry and kept in this file, between
+    the markers below, rather than ``exec``-ed at import: numba caches a function by its
+    file, and the callers that inline it (:func:`integrate`) would keep stale machine code
+    from their cache if a primitive changed elsewhere. Importing this module checks that
+    the generated block matches the registry; after changing a primitive, run
+    ``python workers/kernel.py --write``.
+
 Integrator
     Dormand & Prince, "A family of embedded Runge–Kutta formulae", J. Comp. Appl. Math.
     6 (1980): order 5 with an embedded order-4 error estimate, FSAL, seven stages of
@@ -30,23 +40,28 @@ Failure
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
+from crystalbox.primitives import FUNCTIONS, KERNEL_LEAF_OPCODES
+
 # --- opcodes of the control-law program, evaluated in reversed prefix order -------------
 OP_SENSOR = 0  # push state[arg]
 OP_CONST = 1  # push constants[arg]
-OP_ADD = 2
-OP_SUB = 3
-OP_MUL = 4
-OP_NEG = 5
-OP_SIN = 6
-OP_COS = 7
-OP_EXP = 8
 OP_READING = 9  # push readings[arg], a mean-field sensor computed once per right-hand side
+if {OP_SENSOR, OP_CONST, OP_READING} != KERNEL_LEAF_OPCODES:
+    raise RuntimeError("the kernel's leaf opcodes differ from crystalbox.primitives.KERNEL_LEAF_OPCODES")
 
-OPCODES = {"add": OP_ADD, "sub": OP_SUB, "mul": OP_MUL, "neg": OP_NEG, "sin": OP_SIN, "cos": OP_COS, "exp": OP_EXP}
+OPCODES = {function.name: function.opcode for function in FUNCTIONS.values()}
+"""Function opcodes by primitive name, from the registry."""
+
+# Names for the paper's primitives, for readers of programs (benchmarks/lockstep.py).
+OP_ADD, OP_SUB, OP_MUL, OP_NEG, OP_SIN, OP_COS, OP_EXP = (
+    OPCODES[name] for name in ("add", "sub", "mul", "neg", "sin", "cos", "exp")
+)
 
 # --- status codes --------------------------------------------------------------------
 SUCCESS = 0
@@ -87,6 +102,7 @@ for _table in (_A, _B, _E, _P):
     _table.setflags(write=False)
 
 
+# --- begin of code generated from crystalbox.primitives.FUNCTIONS by `python workers/kernel.py --write` ---
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
 def control_value(ops, args, constants, y, readings, stack):
     """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space."""
@@ -102,26 +118,45 @@ def control_value(ops, args, constants, y, readings, stack):
         elif op == OP_READING:
             top += 1
             stack[top] = readings[args[i]]
-        elif op == OP_NEG:
-            stack[top] = -stack[top]
-        elif op == OP_SIN:
-            stack[top] = math.sin(stack[top])
-        elif op == OP_COS:
-            stack[top] = math.cos(stack[top])
-        elif op == OP_EXP:
-            stack[top] = math.exp(stack[top])
-        else:
-            # reversed prefix order: the first operand is on top
-            first = stack[top]
-            second = stack[top - 1]
+        elif op == 2:  # add
+            a = stack[top]  # reversed prefix order: the first operand is on top
+            b = stack[top - 1]
             top -= 1
-            if op == OP_ADD:
-                stack[top] = first + second
-            elif op == OP_SUB:
-                stack[top] = first - second
-            else:
-                stack[top] = first * second
+            stack[top] = a + b
+        elif op == 3:  # sub
+            a = stack[top]  # reversed prefix order: the first operand is on top
+            b = stack[top - 1]
+            top -= 1
+            stack[top] = a - b
+        elif op == 4:  # mul
+            a = stack[top]  # reversed prefix order: the first operand is on top
+            b = stack[top - 1]
+            top -= 1
+            stack[top] = a * b
+        elif op == 5:  # neg
+            a = stack[top]
+            stack[top] = -a
+        elif op == 6:  # sin
+            a = stack[top]
+            stack[top] = math.sin(a)
+        elif op == 7:  # cos
+            a = stack[top]
+            stack[top] = math.cos(a)
+        elif op == 8:  # exp
+            a = stack[top]
+            stack[top] = math.exp(a)
+        elif op == 10:  # tanh
+            a = stack[top]
+            stack[top] = math.tanh(a)
+        elif op == 11:  # pdiv
+            a = stack[top]  # reversed prefix order: the first operand is on top
+            b = stack[top - 1]
+            top -= 1
+            stack[top] = 1.0 if abs(b) < 1e-06 else a / b
+        else:
+            return math.nan
     return stack[0]
+# --- end of generated code ---
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
@@ -438,3 +473,85 @@ def evaluate_batch(
             for j in range(n):
                 omega[b, j] = math.nan
                 amplitude[b, j] = math.nan
+
+
+# --- generation of control_value from the registry --------------------------------------
+
+_BEGIN = "# --- begin of code generated from crystalbox.primitives.FUNCTIONS by `python workers/kernel.py --write` ---"
+_END = "# --- end of generated code ---"
+
+
+def dispatch_source() -> str:
+    """The source of :func:`control_value` for the current registry, between the markers.
+
+    Each function primitive becomes one case ``op == opcode`` whose body is its
+    ``kernel`` expression of ``a`` (the first operand, on top of the stack) and ``b``.
+    An opcode no case knows returns NaN, so a program the kernel cannot run fails as a
+    non-finite control instead of giving a wrong number.
+    """
+    lines = [
+        _BEGIN,
+        '@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")',
+        "def control_value(ops, args, constants, y, readings, stack):",
+        '    """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space."""',
+        "    top = -1",
+        "    for i in range(ops.shape[0]):",
+        "        op = ops[i]",
+        "        if op == OP_SENSOR:",
+        "            top += 1",
+        "            stack[top] = y[args[i]]",
+        "        elif op == OP_CONST:",
+        "            top += 1",
+        "            stack[top] = constants[args[i]]",
+        "        elif op == OP_READING:",
+        "            top += 1",
+        "            stack[top] = readings[args[i]]",
+    ]
+    for function in FUNCTIONS.values():
+        lines.append(f"        elif op == {function.opcode}:  # {function.name}")
+        if function.arity == 1:
+            lines.append("            a = stack[top]")
+        else:
+            lines += [
+                "            a = stack[top]  # reversed prefix order: the first operand is on top",
+                "            b = stack[top - 1]",
+                "            top -= 1",
+            ]
+        lines.append(f"            stack[top] = {function.kernel}")
+    lines += [
+        "        else:",
+        "            return math.nan",
+        "    return stack[0]",
+        _END,
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _written_dispatch(text: str) -> str:
+    start = text.index(_BEGIN)
+    end = text.index(_END, start) + len(_END)
+    return text[start:end] + "\n"
+
+
+def _check_dispatch() -> None:
+    text = Path(__file__).read_text(encoding="utf-8")
+    if _written_dispatch(text) != dispatch_source():
+        raise RuntimeError(
+            "workers/kernel.py: control_value was generated from another primitive registry than "
+            "crystalbox.primitives.FUNCTIONS; run `python workers/kernel.py --write`"
+        )
+
+
+def _write_dispatch() -> None:
+    path = Path(__file__)
+    text = path.read_text(encoding="utf-8")
+    written = _written_dispatch(text)
+    path.write_text(text.replace(written, dispatch_source()), encoding="utf-8")
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python workers/kernel.py --write   (regenerates control_value from the primitive registry)")
+    _write_dispatch()
+else:
+    _check_dispatch()

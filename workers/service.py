@@ -7,9 +7,10 @@ protocol version, an unknown problem or an invalid law gets an :class:`ErrorRepl
 a log line, and the worker keeps serving. SIGTERM or Ctrl-C withdraws the liveliness
 token first, finishes the request in hand, drops the queued ones and closes the session.
 
-Run ``python -m workers.service --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]
-[--bus-config FILE]``; the bus settings (TLS, user/password) default to the file named by
-``$CRYSTALBOX_BUS_CONFIG``, and a worker waiting for its router logs every 10 s.
+Started as ``crystalbox worker --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]``
+(``crystalbox --bus-config FILE worker ...`` for TLS or user/password; the default is the
+file named by ``$CRYSTALBOX_BUS_CONFIG``); a worker waiting for its router logs every 10 s.
+``python -m workers.service`` takes the same options.
 """
 
 from __future__ import annotations
@@ -22,7 +23,6 @@ import queue
 import secrets
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -43,7 +43,7 @@ from crystalbox.io.bus import (
 from crystalbox.errors import CrystalboxError, ProtocolError
 from crystalbox.evaluation import costs_of
 from crystalbox.io.keys import check_worker_id, eval_key, problem_key, worker_token_key
-from crystalbox.io.processes import stop_processes
+from crystalbox.io.processes import start_crystalbox, stop_processes
 from crystalbox.io.protocol import (
     CandidateResult,
     ErrorCode,
@@ -53,6 +53,8 @@ from crystalbox.io.protocol import (
     ProblemAnnouncement,
     UnknownVersion,
 )
+
+from .local import fast_evaluator
 
 logger = logging.getLogger(__name__)
 
@@ -67,18 +69,6 @@ def default_worker_id() -> str:
     """``<host>-<pid>-<random>``, restricted to key-safe characters."""
     host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40] or "host"
     return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
-
-
-def fast_evaluator(problem: Problem) -> Evaluator:
-    """The compiled kernel's batch evaluator for ``problem``, constants fitted per ``problem.constant_fit``.
-
-    Results carry the fitted constants (:class:`CandidateResult` sends ``evaluation.law``'s).
-    """
-    from .constants import fit_many
-    from .fast import FastEvaluator
-
-    evaluator = FastEvaluator(problem)
-    return lambda laws: fit_many(evaluator, laws)
 
 
 def noop_evaluator(problem: Problem) -> Evaluator:
@@ -274,8 +264,8 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
                 settings: BusSettings | None = None) -> int:
     """Run ``procs`` worker processes (each its own session, token and queryable) until stopped.
 
-    ``procs == 1`` runs in this process. Otherwise children are started with this
-    module's entry point, and SIGTERM/SIGINT is passed on to them; returns the worst exit code.
+    ``procs == 1`` runs in this process. Otherwise children are started as ``crystalbox
+    worker --procs 1`` (:func:`~crystalbox.io.processes.start_crystalbox`), and SIGTERM/SIGINT is passed on to them; returns the worst exit code.
     ``settings`` None reads ``$CRYSTALBOX_BUS_CONFIG``; children get the settings' file
     through that variable.
 
@@ -292,11 +282,15 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
         return 0
     if settings.source is None and settings != OPEN_BUS:
         raise ValueError("worker processes need bus settings read from a file (load_bus_settings)")
-    env = dict(os.environ)
-    env[BUS_CONFIG_ENV] = settings.source or ""
-    command = [sys.executable, "-m", "workers.service", "--connect", connect, "--procs", "1",
-               "--namespace", namespace, "--evaluator", evaluator]
-    children = [subprocess.Popen(command, env=env) for _ in range(procs)]
+    # Each child is one `crystalbox worker --procs 1`, with the settings' file handed over by name.
+    arguments = ["worker", "--connect", connect, "--procs", "1", "--namespace", namespace, "--evaluator", evaluator]
+    children = []
+    try:
+        for _ in range(procs):
+            children.append(start_crystalbox(arguments, environment={BUS_CONFIG_ENV: settings.source or ""}))
+    except BaseException:
+        stop_processes(children, 10.0)
+        raise
     stopping = threading.Event()
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -24,6 +24,23 @@ from .common import (
 ANALYSIS_DISPATCH_TIMEOUT = 300.0
 
 
+def _crystalbox_engine():
+    from analysis.continuation import CRYSTALBOX
+
+    return CRYSTALBOX
+
+
+def _auto07p_engine():
+    from analysis.auto07p import AutoEngine
+
+    return AutoEngine()
+
+
+#: ``--engine NAME`` → a function making the engine (imported only when the command runs).
+#: The engine itself reports what it needs and lacks (AUTO-07p: the package, gfortran).
+ENGINES = {"crystalbox": _crystalbox_engine, "auto07p": _auto07p_engine}
+
+
 def _point(text: str) -> dict[str, float]:
     if not text.strip():
         return {}
@@ -64,8 +81,9 @@ def add_commands(commands) -> None:
                     help="continue the equilibria in NAME: a law constant (k), gamma (a gain on the law), c, c1, "
                     "delta_omega")
     an.add_argument("--range", type=_range, metavar="LOW:HIGH", help="interval of the continuation parameter")
-    an.add_argument("--engine", choices=["crystalbox", "auto07p"], default="crystalbox",
-                    help="continuation engine: ours (default) or AUTO-07p where installed")
+    an.add_argument("--engine", choices=sorted(ENGINES), default="crystalbox",
+                    help="engine of the one-parameter continuations (--continue, and --report with --law): "
+                    "ours (default) or AUTO-07p where installed")
     an.add_argument("--report", metavar="DIR", help="write report.md and figures here "
                     "(default for RUN.mcap: an 'analysis' directory beside it)")
     an.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of the front")
@@ -147,13 +165,14 @@ def _trajectory(problem, law):
     return FastEvaluator(problem, flag_quenching=False).trajectory(law)
 
 
-def _service_settings(quick: bool, laws: int):
+def _service_settings(quick: bool, laws: int, *, engine=None):
     from analysis.service import ServiceSettings
     from analysis.study import StudySettings
 
     if not quick:
-        return ServiceSettings(max_laws=laws)
-    study = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None)
+        return ServiceSettings(study=StudySettings(engine=engine), max_laws=laws)
+    study = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None,
+                          engine=engine)
     return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, max_laws=laws)
 
 
@@ -208,18 +227,10 @@ def analyze_command(args: argparse.Namespace) -> int:
     if args.continue_in:
         if args.range is None:
             raise ConfigError("--continue needs --range LOW:HIGH")
+        from analysis.engine import continue_law
+
         problem = apply_overrides(problem, dict(args.overrides))
-        if args.engine == "auto07p":
-            from analysis.auto07p import auto07p_available, continue_law_with_auto
-
-            available, reason = auto07p_available()
-            if not available:
-                raise ConfigError(f"--engine auto07p: {reason}")
-            result = continue_law_with_auto(problem, law, args.continue_in, args.range)
-        else:
-            from analysis.continuation import continue_law
-
-            result = continue_law(problem, law, args.continue_in, args.range)
+        result = continue_law(problem, law, args.continue_in, args.range, engine=ENGINES[args.engine]())
         print(json.dumps(result.to_json(), indent=1) if args.json else _format_continuation(result))
         return 0
     if args.report:
@@ -229,7 +240,7 @@ def analyze_command(args: argparse.Namespace) -> int:
 
         problem = apply_overrides(problem, dict(args.overrides))
         warm_up()
-        settings = _service_settings(args.quick, args.laws)
+        settings = _service_settings(args.quick, args.laws, engine=ENGINES[args.engine]())
         study = study_law(problem, law, settings.study, evaluate=_pair_evaluator(args.connect, args.namespace),
                           trajectory=_trajectory, progress=say)
         report = write_report(args.report, problem, [study], title=f"Analysis of {args.law} on {problem.name}")

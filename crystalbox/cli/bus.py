@@ -18,6 +18,7 @@ def add_commands(commands) -> None:
     )
     wo.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     wo.add_argument("--procs", type=int, default=1, help="number of single-threaded evaluation processes")
+    wo.add_argument("--worker-id", metavar="ID", help="the worker's id (with --procs 1; default <host>-<pid>-<random>)")
     wo.add_argument("--evaluator", choices=["fast", "noop", "sleep"], default="fast",
                     help="the compiled kernel, or a no-op / a 50 ms sleep for measuring the bus")
     add_namespace_argument(wo)
@@ -33,8 +34,19 @@ def add_commands(commands) -> None:
 
 
 def worker_command(args: argparse.Namespace) -> int:
-    from workers.service import run_workers
+    from workers.service import run_worker, run_workers
 
+    from ..errors import ConfigError
+
+    # Serving, fetching a problem, stopping: a worker's log (a file when the coordinator starts it) says so.
+    logging.getLogger("workers").setLevel(logging.INFO)
+    if args.worker_id is not None:
+        if args.procs != 1:
+            raise ConfigError("--worker-id names one process: it needs --procs 1")
+        run_worker(args.connect, namespace=args.namespace, worker_id=args.worker_id, evaluator=args.evaluator)
+        return 0
+    if args.procs < 1:
+        raise ConfigError(f"--procs must be >= 1, got {args.procs}")
     return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator)
 
 

@@ -94,7 +94,7 @@ def parse_laws(formulas: Sequence[str], config, assignments: Sequence[tuple[str,
                                   f"{', '.join(problem.primitives.constants) or 'none'})")
     return [
         parse_infix(formula, problem.primitives, constants, limits=problem.limits,
-                    default_constant=config.gp.initial_constant)
+                    default_constant=config.constant_fit.initial)
         for formula in formulas
     ]
 

@@ -32,22 +32,22 @@ def add_commands(commands) -> None:
     ev.set_defaults(handler=evaluate_command)
 
 
-def _finite_or_none(value: float) -> float | None:
-    return value if math.isfinite(value) else None
+#: The keys of an evaluation that ``--json`` prints (a documented contract), encoded by its one codec.
+JSON_FIELDS = ("omega", "amplitude", "costs", "flags", "penalty")
 
 
 def evaluation_record(formula: str, evaluation, elapsed_ms: float) -> dict:
-    """The JSON object ``crystalbox evaluate --json`` prints for one law."""
-    return {
-        "law": formula,
-        "length": evaluation.law.length,
-        "omega": [_finite_or_none(w) for w in evaluation.omega],
-        "amplitude": [_finite_or_none(a) for a in evaluation.amplitude],
-        "costs": list(evaluation.costs),
-        "flags": list(evaluation.flags),
-        "penalty": evaluation.penalty,
-        "elapsed_ms": elapsed_ms,
-    }
+    """The JSON object ``crystalbox evaluate --json`` prints for one law.
+
+    The evaluation's values are :func:`crystalbox.records.codec`'s record of it (non-finite
+    numbers as ``"nan"``, ``"inf"``, ``"-inf"``), cut to the documented keys.
+    """
+    from ..evaluation import Evaluation
+    from ..records import codec
+
+    fields = codec(Evaluation).to_record(evaluation)
+    return {"law": formula, "length": evaluation.law.length, **{key: fields[key] for key in JSON_FIELDS},
+            "elapsed_ms": elapsed_ms}
 
 
 _PER_OSCILLATOR_COLUMNS = 4

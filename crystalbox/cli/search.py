@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import logging
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -58,52 +56,163 @@ def add_commands(commands) -> None:
     rp.set_defaults(handler=replay_command)
 
 
-def _show_progress(report) -> None:
-    best = "-" if report.best_first_cost is None else f"{report.best_first_cost:.6g}"
-    print(
-        f"\rgeneration {report.generation}: {report.done}/{report.total} evaluated, "
-        f"{report.per_second:.0f}/s, {report.workers_alive} workers, best first cost {best}, "
-        f"cache hits {report.cache_hits}   ",
-        end="", file=sys.stderr, flush=True,
-    )
+class ProgressDisplay:
+    """``crystalbox run``'s progress on stderr: a live display on a terminal, plain lines otherwise.
+
+    On a terminal one region is redrawn in place (rich's ``Live``): the generation, the
+    evaluations done of the generation's total, the rate, the ETA of the generation and of
+    the run, the workers alive, the best costs and the cache hits. Log records are printed
+    above it (the root logger's stream handlers write through rich while it is live), so
+    they never tear the display. When stderr is not a terminal (a pipe, CI, ``make demo``
+    into a file), one plain line per generation, as its evaluations complete.
+
+    Parameters
+    ----------
+    generations
+        The bred generations the run asks for (the display counts generation 0 too).
+    costs
+        The names of the costs, in order, for the "best" column.
+    stream
+        Where to draw (default ``sys.stderr``).
+    """
+
+    def __init__(self, generations: int, costs: list[str], stream=None) -> None:
+        self.generations = generations
+        self.costs = costs
+        self.stream = sys.stderr if stream is None else stream
+        self.started = time.perf_counter()
+        self._live = None
+        self._swapped: list = []
+        self._finished: dict[int, float] = {}  # generation -> perf_counter when its evaluations completed
+
+    def __enter__(self) -> ProgressDisplay:
+        if self.stream.isatty():
+            from rich.console import Console
+            from rich.live import Live
+
+            self._live = Live(self._render(None), console=Console(file=self.stream), refresh_per_second=4,
+                              transient=False, redirect_stdout=False, redirect_stderr=False)
+            self._live.start()
+            # Log records through rich, above the live region, instead of into it.
+            for handler in logging.getLogger().handlers:
+                if isinstance(handler, logging.StreamHandler) and getattr(handler, "stream", None) is self.stream:
+                    self._swapped.append(handler)
+                    handler.setStream(_ConsoleStream(self._live.console))
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for handler in self._swapped:
+            handler.setStream(self.stream)
+        self._swapped = []
+        if self._live is not None:
+            self._live.stop()
+            self._live = None
+
+    def __call__(self, report) -> None:
+        if report.done == report.total:
+            self._finished.setdefault(report.generation, time.perf_counter())
+        if self._live is not None:
+            self._live.update(self._render(report))
+        elif report.done == report.total:
+            print(self.line(report), file=self.stream, flush=True)
+
+    def eta(self, report) -> tuple[float | None, float | None]:
+        """Seconds left in this generation and in the run (None until a rate is known)."""
+        left = (report.total - report.done) / report.per_second if report.per_second > 0 else None
+        if report.done == report.total:
+            left = 0.0
+        done = sorted(self._finished.items())
+        if left is None or not done:
+            return left, None
+        per_generation = (done[-1][1] - self.started) / len(done)
+        remaining = max(self.generations - report.generation, 0)
+        return left, left + remaining * per_generation
+
+    def line(self, report) -> str:
+        """The report as one plain line."""
+        left, total_left = self.eta(report)
+        return (f"generation {report.generation}/{self.generations}: {report.done}/{report.total} evaluated, "
+                f"{report.per_second:.0f}/s, ETA {_duration(total_left if total_left is not None else left)}, "
+                f"{report.workers_alive} workers, best {self._best(report)}, cache hits {report.cache_hits}")
+
+    def _best(self, report) -> str:
+        if report.best_costs is None:
+            return "-"
+        return ", ".join(f"{name} {value:.6g}" for name, value in zip(self.costs, report.best_costs))
+
+    def _render(self, report):
+        from rich.progress_bar import ProgressBar
+        from rich.table import Table
+
+        table = Table.grid(padding=(0, 1))
+        if report is None:
+            table.add_row("starting: the router, the workers, the first generation ...")
+            return table
+        left, total_left = self.eta(report)
+        table.add_row(f"[bold]generation {report.generation}[/]/{self.generations}",
+                      ProgressBar(total=max(report.total, 1), completed=report.done, width=30),
+                      f"{report.done}/{report.total} evaluated", f"{report.per_second:.0f}/s",
+                      f"ETA generation {_duration(left)}, run {_duration(total_left)}")
+        table.add_row(f"workers {report.workers_alive}", f"best {self._best(report)}",
+                      f"cache hits {report.cache_hits}", "", f"elapsed {_duration(time.perf_counter() - self.started)}")
+        return table
+
+
+class _ConsoleStream:
+    """A text stream that prints through a rich console (above its live region)."""
+
+    def __init__(self, console) -> None:
+        self.console = console
+
+    def write(self, text: str) -> int:
+        self.console.print(text.rstrip("\n"), markup=False, highlight=False, soft_wrap=True)
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+def _duration(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    seconds = int(round(seconds))
+    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
 def run_command(args: argparse.Namespace) -> int:
+    from coordinator import RunSettings, load_search_config
     from coordinator import run as run_search
+    from workers import LocalEvaluator
     from workers.fast import fast_trajectory
-    from workers.service import fast_evaluator
 
-    from ..config import load_config
-    from ..evaluation import with_measure
-    from ..frequency import FrequencyMeasure
     from ..io.processes import stop_processes
     from .analysis import finish_analysis, start_analysis_service
 
-    config = load_config(args.config)
-    if args.measure:
-        config = dataclasses.replace(config, problem=with_measure(config.problem, FrequencyMeasure(args.measure)))
+    config = load_search_config(args.config)
     out = args.out or Path("runs") / f"{config.problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    settings = RunSettings(out_dir=out, workers=args.workers, population=args.population,
+                           generations=args.generations, seed=args.seed, measure=args.measure, listen=args.listen,
+                           no_workers=args.no_workers, resume=args.resume,
+                           config_toml=Path(args.config).read_text(encoding="utf-8"))
     if args.no_workers:  # show remote workers joining and leaving while the run waits for them
         logging.getLogger("crystalbox.io.dispatch").setLevel(logging.INFO)
     service = None
     if args.analyze:
-        if args.workers == 0:
+        if settings.in_process:
             from ..errors import ConfigError
 
             raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
         service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws)
+    searched = settings.applied(config)
+    display = ProgressDisplay(searched.gp.generations, [kind.value for kind in searched.problem.objectives.costs])
     try:
-        result = run_search(
-            config, out_dir=out, workers=args.workers, population=args.population, generations=args.generations,
-            seed=args.seed, listen=args.listen, no_workers=args.no_workers, progress=_show_progress,
-            local_evaluator=fast_evaluator, resume=args.resume,
-            config_toml=Path(args.config).read_text(encoding="utf-8"), trajectory_function=fast_trajectory,
-        )
+        with display:
+            result = run_search(config, settings, evaluator=LocalEvaluator() if settings.in_process else None,
+                                progress=display, trajectory=fast_trajectory)
     except BaseException:
         if service is not None:
             stop_processes([service], 10.0)
         raise
-    print(file=sys.stderr)
     print(result.front_table.read_text(), end="")
     print(
         f"{len(result.generations)} generation(s), {result.evaluations} evaluations, {result.cache_hits} cache hits, "

@@ -1,6 +1,8 @@
 """The dispatcher: evaluate candidate laws on whichever workers are on the bus.
 
-The coordinator and the analysis service both farm simulations out with it::
+The coordinator and the analysis service both farm simulations out with it, through
+:class:`DispatchedEvaluator` (the :class:`~crystalbox.evaluator.Evaluator` of a bus, one
+dispatcher per problem)::
 
     with Dispatcher(bus, problem) as dispatcher:
         evaluations = dispatcher.evaluate(laws)
@@ -25,8 +27,8 @@ How it works (one thread sends; Zenoh callbacks only record into a queue):
   to ``/worker``). Liveliness changes are stamped when Zenoh reports them and handed over
   on the dispatching thread, so a callback may write to a log that thread owns.
 
-Front publication (:func:`publish_front`, :func:`serve_fronts`): the coordinator (and
-``crystalbox replay --publish``) pushes a :class:`~crystalbox.io.protocol.FrontPublication`
+Front publication (:func:`serve_fronts` here, ``coordinator.publication.publish_front``
+there): the coordinator (and ``crystalbox replay --publish``) pushes a :class:`~crystalbox.io.protocol.FrontPublication`
 to ``crystalbox/front`` as a query payload; every service serving that key (the analysis
 service) decodes it and answers with a :class:`~crystalbox.io.protocol.FrontReceipt`, so the
 publisher learns who took it. A query, not a put: the bus has no publish/subscribe, and a
@@ -516,36 +518,77 @@ def evaluate_over_bus(connect: str, problem: Problem, laws: Sequence[ControlLaw]
         return dispatcher.evaluate(laws, timeout=timeout)
 
 
-# ------------------------------------------------------------------------------ fronts
+class DispatchedEvaluator:
+    """The :class:`~crystalbox.evaluator.Evaluator` of a bus: laws go to whichever workers are connected.
 
+    One :class:`Dispatcher` per problem, opened on the problem's first batch and kept
+    (its problem stays served, its watcher keeps the workers known) until :meth:`close`::
 
-def publish_front(bus: Bus, publication: FrontPublication, *, namespace: str = "",
-                  timeout: float = 5.0) -> tuple[FrontReceipt, ...]:
-    """Push a final front to every receiver serving ``crystalbox/front``; their receipts.
+        with Bus.client(endpoint) as bus, DispatchedEvaluator(bus, timeout=600.0) as evaluator:
+            evaluations = evaluator.evaluate(problem, laws)
 
-    Waits until every receiver has answered or ``timeout`` seconds pass; with nobody
-    serving the key it returns at once with no receipt (logged). Invalid answers are
-    logged and dropped.
+    Parameters
+    ----------
+    bus
+        An open bus (a client, or the embedded router); it must outlive this evaluator.
+    namespace
+        Key prefix shared with the workers.
+    settings
+        Batching, credits, timeouts of each dispatcher.
+    timeout
+        The deadline of one :meth:`evaluate` call when it gives none (None: no deadline;
+        with no worker the dispatcher then waits, warning every ``settings.idle_warning`` s).
+    on_send, on_event
+        Handed to each dispatcher (see :class:`Dispatcher`).
     """
-    replies = bus.fetch(front_key(namespace), payload=publication.to_bytes(), timeout=timeout)
-    receipts = []
-    for payload in replies:
-        try:
-            receipt = FrontReceipt.from_bytes(payload)
-        except ProtocolError as error:
-            logger.warning("ignoring an invalid front receipt: %s", error)
-            continue
-        if receipt.run_id != publication.run_id:
-            logger.warning("ignoring a receipt from %s for run %s", receipt.receiver, receipt.run_id)
-            continue
-        receipts.append(receipt)
-    if receipts:
-        logger.info("front of run %s (%d laws) taken by %s", publication.run_id, len(publication.laws),
-                    ", ".join(sorted(r.receiver for r in receipts)))
-    else:
-        logger.info("front of run %s published on %s; no receiver answered", publication.run_id,
-                    front_key(namespace))
-    return tuple(receipts)
+
+    def __init__(self, bus: Bus, *, namespace: str = "", settings: DispatchSettings = DispatchSettings(),
+                 timeout: float | None = None, on_send: Callable[[str, int], None] | None = None,
+                 on_event: Callable[[WorkerEvent], None] | None = None) -> None:
+        if timeout is not None and not timeout > 0:
+            raise ValueError(f"timeout must be > 0 s or None, got {timeout}")
+        self._bus = bus
+        self._namespace = namespace
+        self._settings = settings
+        self._timeout = timeout
+        self._on_send = on_send
+        self._on_event = on_event
+        self._dispatchers: dict[str, Dispatcher] = {}
+
+    def __enter__(self) -> DispatchedEvaluator:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def dispatcher(self, problem: Problem) -> Dispatcher:
+        """The dispatcher of ``problem`` (opened now if it is not yet): to wait for workers, say."""
+        key = problem_hash(problem)
+        if key not in self._dispatchers:
+            self._dispatchers[key] = Dispatcher(self._bus, problem, namespace=self._namespace,
+                                                settings=self._settings, on_send=self._on_send,
+                                                on_event=self._on_event)
+        return self._dispatchers[key]
+
+    def evaluate(self, problem: Problem, laws: Sequence[ControlLaw], *,
+                 timeout: float | None = None) -> list[Evaluation]:
+        """Evaluate ``laws`` on the workers; the evaluations in the order of ``laws``.
+
+        Raises
+        ------
+        DispatchError
+            If the deadline (``timeout``, else the evaluator's) passes, or a task keeps failing.
+        """
+        return self.dispatcher(problem).evaluate(laws, timeout=self._timeout if timeout is None else timeout)
+
+    def close(self) -> None:
+        """Close every dispatcher (withdraw the problems, cancel what is in flight)."""
+        dispatchers, self._dispatchers = self._dispatchers, {}
+        for dispatcher in dispatchers.values():
+            dispatcher.close()
+
+
+# ------------------------------------------------------------------------------ fronts
 
 
 def serve_fronts(bus: Bus, on_front: Callable[[FrontPublication], None], *, receiver: str,

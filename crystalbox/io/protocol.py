@@ -33,7 +33,7 @@ import hashlib
 import math
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -46,6 +46,7 @@ from ..frequency import MeasureSettings
 from .keys import check_problem_hash, check_worker_id
 from ..model import OscillatorNetwork
 from ..primitives import Primitives
+from ..records import Form, Integer, RecordError, RecordLimits, codec
 from ..problem import ConstantFit, Objectives, Problem
 from ..simulation import KernelSettings, SimulationSettings
 
@@ -393,71 +394,62 @@ class EvaluationRequest(Message):
         return laws
 
 
+_EVALUATION = codec(Evaluation)
+#: What a receiver accepts in a result (every field of it is checked against these).
+RESULT_LIMITS = RecordLimits(max_items=1024, max_text=MAX_TEXT, max_name=128)
+_TASK_ID = Integer(minimum=0)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class CandidateResult:
-    """The score of one candidate; ``constants`` are the (optimised) constant values."""
+    """The score of one candidate: its task id and the :class:`Evaluation`'s fields, the law as its constants.
+
+    On the wire ``[task_id, *fields]`` in :class:`Evaluation`'s field order
+    (:func:`crystalbox.records.codec`); ``values`` holds the decoded fields by name, the
+    law as the (optimised) constants the worker returned, until :meth:`evaluation`
+    binds them to the tree the receiver sent.
+    """
 
     task_id: int
-    costs: tuple[float, ...]
-    omega: tuple[float, ...]
-    amplitude: tuple[float, ...]
-    flags: tuple[str, ...]
-    penalty: str | None
-    penalty_message: str | None
-    steps: int
-    rhs_calls: int
-    constants: tuple[tuple[str, float], ...]
+    values: Mapping[str, Any]
 
     @classmethod
     def of(cls, task_id: int, evaluation: Evaluation) -> CandidateResult:
-        return cls(
-            task_id=task_id, costs=evaluation.costs, omega=evaluation.omega, amplitude=evaluation.amplitude,
-            flags=evaluation.flags, penalty=evaluation.penalty, penalty_message=evaluation.penalty_message,
-            steps=evaluation.steps, rhs_calls=evaluation.rhs_calls, constants=evaluation.law.constants,
-        )
+        return cls(task_id=task_id, values=_EVALUATION.values_of(evaluation))
+
+    @property
+    def costs(self) -> tuple[float, ...]:
+        return self.values["costs"]
+
+    @property
+    def omega(self) -> tuple[float, ...]:
+        return self.values["omega"]
+
+    @property
+    def amplitude(self) -> tuple[float, ...]:
+        return self.values["amplitude"]
+
+    @property
+    def constants(self) -> tuple[tuple[str, float], ...]:
+        return self.values["law"]
 
     def evaluation(self, law: ControlLaw) -> Evaluation:
         """The :class:`Evaluation` of ``law`` (the tree sent) with the returned constants."""
-        return Evaluation(
-            law=law.with_constants(dict(self.constants)), omega=self.omega, amplitude=self.amplitude,
-            costs=self.costs, flags=self.flags, penalty=self.penalty, penalty_message=self.penalty_message,
-            steps=self.steps, rhs_calls=self.rhs_calls,
-        )
+        return _EVALUATION.build(self.values, law=law)
 
     def _wire(self) -> list:
-        return [self.task_id, list(self.costs), list(self.omega), list(self.amplitude), list(self.flags),
-                self.penalty, self.penalty_message, self.steps, self.rhs_calls,
-                [[name, value] for name, value in self.constants]]
+        return [self.task_id, *_EVALUATION.encode(self.values, Form.WIRE)]
 
     @classmethod
     def _from_wire(cls, item: object, path: str) -> CandidateResult:
-        fields = _list(item, path, max_len=10)
-        if len(fields) != 10:
-            raise ProtocolError(f"{path} must have 10 fields, got {len(fields)}")
-        task_id, costs, omega, amplitude, flags, penalty, message, steps, rhs_calls, constants = fields
-
-        def floats(value: object, name: str) -> tuple[float, ...]:
-            items = _list(value, f"{path}.{name}", max_len=1024)
-            return tuple(_float(v, f"{path}.{name}[{j}]") for j, v in enumerate(items))
-
-        pairs = []
-        for j, pair in enumerate(_list(constants, f"{path}.constants", max_len=1024)):
-            pair = _list(pair, f"{path}.constants[{j}]", max_len=2)
-            if len(pair) != 2:
-                raise ProtocolError(f"{path}.constants[{j}] must be [name, value]")
-            pairs.append((_str(pair[0], f"{path}.constants[{j}].name", max_len=128),
-                          _float(pair[1], f"{path}.constants[{j}].value", finite=True)))
-        return cls(
-            task_id=_int(task_id, f"{path}.task_id", minimum=0),
-            costs=floats(costs, "costs"), omega=floats(omega, "omega"), amplitude=floats(amplitude, "amplitude"),
-            flags=tuple(_str(f, f"{path}.flags[{j}]", max_len=128)
-                        for j, f in enumerate(_list(flags, f"{path}.flags", max_len=1024))),
-            penalty=None if penalty is None else _str(penalty, f"{path}.penalty", max_len=128),
-            penalty_message=None if message is None else _str(message, f"{path}.penalty_message"),
-            steps=_int(steps, f"{path}.steps", minimum=0),
-            rhs_calls=_int(rhs_calls, f"{path}.rhs_calls", minimum=0),
-            constants=tuple(pairs),
-        )
+        fields = _list(item, path, max_len=1 + len(_EVALUATION.fields))
+        if not fields:
+            raise ProtocolError(f"{path} must be [task_id, {', '.join(_EVALUATION.keys)}]")
+        try:
+            return cls(task_id=_TASK_ID.decode(fields[0], f"{path}.task_id", RESULT_LIMITS, Form.WIRE),
+                       values=_EVALUATION.decode(fields[1:], path, limits=RESULT_LIMITS, form=Form.WIRE))
+        except RecordError as error:
+            raise ProtocolError(str(error)[:300]) from None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

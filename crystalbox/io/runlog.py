@@ -1,26 +1,28 @@
-"""The MCAP logs of crystalbox: channel schemas, a small channel writer and the stream reader.
+"""The MCAP logs of crystalbox: the generic channel writer and stream reader, and the run log's channels.
 
-Two kinds of file share this module, so that the coordinator and the analysis service
-(which never import each other) write and read the same format::
+Two kinds of file are written with this module, so that the coordinator and the analysis
+service (which never import each other) write and read one format::
 
     run.mcap       the coordinator's log of one run   (/run, /evaluation, /generation,
-                   /worker, /trajectory, /trajectory/preview, /front)
-    analysis.mcap  beside it, the analysis service's  (/analysis)
+                   /worker, /trajectory, /trajectory/preview, /front: RUN_CHANNELS here)
+    analysis.mcap  beside it, the analysis service's  (/analysis: its schema is the
+                   service's own, in analysis/log.py, handed to the writer)
 
 An MCAP file cannot be appended to once it is finished, so the analysis of a run goes to
-a file of its own, :func:`analysis_log_path` of the run log. Writing one::
+a file of its own, :func:`analysis_log_path` of the run log.
 
-    with AnalysisLogWriter(analysis_log_path(run_mcap), run_id=run_id, run_log=run_mcap) as log:
-        log.write("/analysis", record)        # one record per analysed law
-
-Every channel has a JSON Schema (:data:`CHANNELS`, stored in the file); messages are JSON
-(what people look at, Foxglove reads it) or msgpack (bulky arrays: trajectories, with a
-downsampled JSON preview channel beside). Files are chunked (zstd, ~512 KiB) and indexed;
-the header names the log kind and the format version (``library = "crystalbox run log 1"``),
-which the reader checks. :func:`read_log` reads front to back with MCAP's stream reader,
-so a file cut short by a kill is read up to its last complete record. Nothing read is
-unpickled or evaluated: JSON through :mod:`json`, msgpack with bounded containers and no
-extension types.
+Every channel has a JSON Schema (a :class:`ChannelSpec`, stored in the file); messages
+are JSON (what people look at, Foxglove reads it) or msgpack (bulky arrays:
+trajectories, with a downsampled JSON preview channel beside). Non-finite floats in JSON
+follow :mod:`crystalbox.records` (``"nan"``, ``"inf"``, ``"-inf"``), and the
+/evaluation fields and their schema come from that module's codec of
+:class:`~crystalbox.evaluation.Evaluation`. Files are chunked (zstd, ~512 KiB) and
+indexed; the header names the log kind and the format version (``library = "crystalbox
+run log 2"``), which the reader checks (versions 1 and 2 are read). :func:`read_log`
+reads front to back with MCAP's stream reader, so a file cut short by a kill is read up
+to its last complete record; a channel the reader was not given a spec for is checked
+against the schema the file itself stores. Nothing read is unpickled or evaluated: JSON
+through :mod:`json`, msgpack with bounded containers and no extension types.
 """
 
 from __future__ import annotations
@@ -28,11 +30,10 @@ from __future__ import annotations
 import enum
 import json
 import logging
-import math
 import re
 import struct
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
@@ -41,15 +42,21 @@ from typing import IO, Any
 import msgpack
 import zstandard
 from mcap.exceptions import McapError
-from mcap.records import Channel, Header, Message, Metadata
+from mcap.records import Channel, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import CrystalboxError
+from ..evaluation import Evaluation
+from ..records import NUMBER_SCHEMA, codec
 
 logger = logging.getLogger(__name__)
 
-LOG_FORMAT_VERSION = 1
+LOG_FORMAT_VERSION = 2
+#: Format versions this reader reads. Version 1 differs only in the analysis records,
+#: which wrote some non-finite numbers as null (read them with
+#: ``number_from_json(value, where, legacy_null=True)``); see docs/log-format.md.
+READ_VERSIONS = (1, 2)
 CHUNK_SIZE = 512 * 1024
 PROFILE = "crystalbox"
 ANALYSIS_LOG_NAME = "analysis.mcap"
@@ -76,24 +83,14 @@ class Encoding(enum.StrEnum):
 
 # ----------------------------------------------------------------------------- schemas
 
-NUMBER = {"type": ["number", "string"], "description": "a float; in JSON non-finite as \"nan\", \"inf\", \"-inf\""}
-NUMBERS = {"type": "array", "items": NUMBER}
+NUMBERS = {"type": "array", "items": NUMBER_SCHEMA}
 TREE = {"type": "object", "required": ["tokens", "constants"],
         "properties": {"tokens": {"type": "array", "items": {"type": ["string", "number"]}},
                        "constants": {"type": "object", "additionalProperties": {"type": "number"}}}}
-_LAW = {"type": "object", "required": ["tree", "infix"],
-        "properties": {"tree": TREE, "infix": {"type": "string"}}}
-_EVALUATION_FIELDS = {
-    "constants": {"type": "object", "additionalProperties": {"type": "number"}},
-    "costs": NUMBERS, "omega": NUMBERS, "amplitude": NUMBERS,
-    "flags": {"type": "array", "items": {"type": "string"}},
-    "penalty": {"type": ["string", "null"]}, "penalty_message": {"type": ["string", "null"]},
-    "steps": {"type": "integer"}, "rhs_calls": {"type": "integer"},
-}
+_EVALUATION_FIELDS = codec(Evaluation).properties()
 _MEMBER = {"type": "object", "required": ["infix", "tree", "costs", "evaluation"],
            "properties": {"infix": {"type": "string"}, "tree": TREE, "costs": NUMBERS,
                           "evaluation": {"type": ["object", "null"], "properties": _EVALUATION_FIELDS}}}
-_COMPLEX = {"type": "array", "items": NUMBER, "minItems": 2, "maxItems": 2, "description": "[real, imaginary]"}
 _TRAJECTORY_FIELDS = {
     "run_id": {"type": "string"}, "index": {"type": "integer", "description": "position in the final front"},
     "law": {"type": "string", "description": "infix"}, "tree": TREE,
@@ -106,30 +103,6 @@ _TRAJECTORY_FIELDS = {
     "r": {**NUMBERS, "description": "Kuramoto order parameter, computed on all samples, then subsampled"},
 }
 _TRAJECTORY_REQUIRED = ["run_id", "index", "law", "tree", "status", "samples", "points", "t", "x", "xdot", "r"]
-# analysis.branches.ContinuationResult.to_json(): the keys the continuation engine fixes as a contract.
-# It writes non-finite numbers as null.
-_NUM = {"type": ["number", "string", "null"], "description": "a float; non-finite as null (or as in NUMBER)"}
-_NUMS = {"type": "array", "items": _NUM}
-_CONTINUATION = {
-    "type": "object", "required": ["parameter", "branches", "special_points"],
-    "properties": {
-        "parameter": {"type": "string"}, "bounds": _NUMS,
-        "state_names": {"type": "array", "items": {"type": "string"}},
-        "fixed": {"type": "object", "additionalProperties": _NUM}, "engine": {"type": "string"},
-        "branches": {"type": "array", "items": {
-            "type": "object", "required": ["param", "states", "stable"],
-            "properties": {"param": _NUMS, "states": {"type": "array", "items": _NUMS},
-                           "stable": {"type": "array", "items": {"type": "boolean"}},
-                           "unstable_count": {"type": "array", "items": {"type": "integer"}},
-                           "ends": {"type": "array", "items": {"type": "string"}}}}},
-        "special_points": {"type": "array", "items": {
-            "type": "object", "required": ["kind", "param", "state", "located"],
-            "properties": {"kind": {"enum": ["fold", "hopf", "branch", "endpoint"]}, "param": _NUM,
-                           "state": _NUMS, "located": {"type": "boolean"}, "bracket": _NUMS,
-                           "residual": _NUM, "branch": {"type": "integer"}, "meaning": {"type": "string"},
-                           "end_reason": {"type": ["string", "null"]}, "engine": {"type": "string"}}}},
-    },
-}
 
 _SCHEMAS: dict[str, dict] = {
     "/run": {
@@ -161,7 +134,7 @@ _SCHEMAS: dict[str, dict] = {
         "properties": {
             "generation": {"type": "integer"}, "asked": {"type": "integer"}, "cache_hits": {"type": "integer"},
             "evaluated": {"type": "integer"}, "penalised_unsent": {"type": "integer"},
-            "best_first_cost": NUMBER, "best_costs": NUMBERS, "front_size": {"type": "integer"},
+            "best_first_cost": NUMBER_SCHEMA, "best_costs": NUMBERS, "front_size": {"type": "integer"},
             "seconds": {"type": "number"},
             "workers": {"type": ["integer", "null"],
                         "description": "workers live when the generation was told; null in process (optional)"},
@@ -203,48 +176,6 @@ _SCHEMAS: dict[str, dict] = {
         "properties": {"front": {"type": "array", "items": {
             "type": "object", "required": ["law", "tree", "length", "constants", "costs", "flags"]}}},
     },
-    "/analysis": {
-        "title": "crystalbox.Analysis", "type": "object",
-        "description": "one analysed law; every key beyond the required ones may be absent or null",
-        "required": ["run_id", "law", "status"],
-        "properties": {
-            "run_id": {"type": "string"}, "front_index": {"type": ["integer", "null"]},
-            "source": {"enum": ["run", "replay", "cli"]},
-            "status": {"type": "string", "description": "ok, or a failure code of the analysis"},
-            "message": {"type": ["string", "null"]},
-            "law": _LAW,
-            "simplified": {"type": ["object", "null"],
-                           "properties": {"infix": {"type": "string"}, "latex": {"type": "string"},
-                                          "tree": {**TREE, "type": ["object", "null"]}}},
-            "averaged_equations": {
-                "type": ["object", "null"],
-                "properties": {"variables": {"type": "array", "items": {"type": "string"}},
-                               "equations": {"type": "array", "items": {
-                                   "type": "object", "required": ["lhs", "rhs"],
-                                   "properties": {"lhs": {"type": "string"}, "rhs": {"type": "string"}},
-                                   "description": "LaTeX, e.g. lhs \\dot R_0"}},
-                               "parameters": {"type": "object", "additionalProperties": NUMBER}}},
-            "equilibria": {"type": "array", "items": {
-                "type": "object", "required": ["state", "stable"],
-                "properties": {"state": NUMBERS, "state_names": {"type": "array", "items": {"type": "string"}},
-                               "stable": {"type": ["boolean", "null"]},
-                               "eigenvalues": {"type": "array", "items": _COMPLEX},
-                               "kind": {"type": "string"}, "meaning": {"type": "string"}}}},
-            "continuation": {"type": "array", "items": _CONTINUATION},
-            "curves": {"type": "array", "items": {"type": "object",
-                                                  "description": "analysis.branches.Curve.to_json()"}},
-            "critical_values": {"type": "array", "items": {
-                "type": "object", "required": ["parameter", "value", "meaning"],
-                "properties": {"parameter": {"type": "string"}, "value": NUMBER, "meaning": {"type": "string"},
-                               "kind": {"type": "string"}, "located": {"type": "boolean"}}}},
-            "floquet": {"type": ["object", "null"], "required": ["verdict"],
-                        "properties": {"verdict": {"type": "string"},
-                                       "multipliers": {"type": "array", "items": _COMPLEX},
-                                       "message": {"type": ["string", "null"]}}},
-            "report": {"type": ["string", "null"], "description": "path of the report written"},
-            "seconds": {"type": "number"},
-        },
-    },
 }
 
 
@@ -258,23 +189,34 @@ class ChannelSpec:
 
     @property
     def required(self) -> tuple[str, ...]:
-        return tuple(self.schema["required"])
+        return tuple(self.schema.get("required", ()))
+
+    def check(self, record: object) -> Mapping[str, Any]:
+        """A decoded record of this channel: a map holding the channel's required keys.
+
+        Raises
+        ------
+        RunLogError
+            Naming the topic and the missing keys.
+        """
+        if not isinstance(record, dict):
+            raise RunLogError(f"{self.topic}: a message must be a map")
+        missing = [key for key in self.required if key not in record]
+        if missing:
+            raise RunLogError(f"{self.topic}: message lacks {', '.join(missing)}")
+        return record
 
 
-CHANNELS: Mapping[str, ChannelSpec] = MappingProxyType({
+RUN_CHANNELS: Mapping[str, ChannelSpec] = MappingProxyType({
     topic: ChannelSpec(topic=topic, encoding=Encoding.MSGPACK if topic == "/trajectory" else Encoding.JSON,
                        schema=schema)
     for topic, schema in _SCHEMAS.items()
 })
-RUN_TOPICS = ("/run", "/evaluation", "/generation", "/worker", "/trajectory", "/trajectory/preview", "/front")
-ANALYSIS_TOPICS = ("/analysis",)
-TOPICS_OF: Mapping[LogKind, tuple[str, ...]] = MappingProxyType(
-    {LogKind.RUN: RUN_TOPICS, LogKind.ANALYSIS: ANALYSIS_TOPICS})
 
 
-def schemas(kind: LogKind = LogKind.RUN) -> dict[str, dict]:
-    """The JSON Schemas of a log kind's channels, by topic (as stored in its files)."""
-    return {topic: dict(CHANNELS[topic].schema) for topic in TOPICS_OF[kind]}
+def schemas() -> dict[str, dict]:
+    """The JSON Schemas of the run log's channels, by topic (as stored in ``run.mcap``)."""
+    return {topic: dict(spec.schema) for topic, spec in RUN_CHANNELS.items()}
 
 
 def analysis_log_path(run_log: str | Path) -> Path:
@@ -285,45 +227,11 @@ def analysis_log_path(run_log: str | Path) -> Path:
 # ------------------------------------------------------------------------------ codecs
 
 
-def number(value: float) -> float | str:
-    """A float for JSON: finite as is (exact through repr), else ``"nan"``, ``"inf"``, ``"-inf"``."""
-    value = float(value)
-    return value if math.isfinite(value) else str(value)
-
-
-def from_number(value: object, where: str) -> float:
-    """The inverse of :func:`number` (msgpack's native non-finite floats pass too).
-
-    Raises
-    ------
-    ValueError
-        On anything but a number or one of the three strings.
-    """
-    if isinstance(value, bool):
-        raise ValueError(f"{where}: expected a number, got a boolean")
-    if isinstance(value, (int, float)):
-        return float(value)
-    if value in ("nan", "inf", "-inf"):
-        return float(value)
-    raise ValueError(f"{where}: expected a number, got {value!r:.60}")
-
-
 def encode(record: Mapping[str, Any], encoding: Encoding = Encoding.JSON) -> bytes:
-    """A record's bytes: compact UTF-8 JSON (no NaN allowed: use :func:`number`), or msgpack."""
+    """A record's bytes: compact UTF-8 JSON (no NaN allowed: :func:`crystalbox.records.json_number`), or msgpack."""
     if encoding is Encoding.MSGPACK:
         return msgpack.packb(record, use_bin_type=True)
     return json.dumps(record, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode("utf-8")
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by :func:`number`'s string and tuples as lists."""
-    if isinstance(value, float):
-        return number(value)
-    if isinstance(value, Mapping):
-        return {key: json_safe(item) for key, item in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [json_safe(item) for item in value]
-    return value
 
 
 def decode(data: bytes, encoding: Encoding, where: str) -> Any:
@@ -350,20 +258,16 @@ def decode(data: bytes, encoding: Encoding, where: str) -> Any:
         raise RunLogError(f"{where}: message is not JSON: {error}"[:300]) from None
 
 
-def check_record(topic: str, record: object) -> Mapping[str, Any]:
-    """A decoded record of ``topic``: a map holding the channel's required keys.
+
+def check_record(topic: str, record: object, channels: Mapping[str, ChannelSpec] = RUN_CHANNELS) -> Mapping[str, Any]:
+    """A decoded record of ``topic`` (one of ``channels``): a map holding the channel's required keys.
 
     Raises
     ------
     RunLogError
         Naming the topic and the missing keys.
     """
-    if not isinstance(record, dict):
-        raise RunLogError(f"{topic}: a message must be a map")
-    missing = [key for key in CHANNELS[topic].required if key not in record]
-    if missing:
-        raise RunLogError(f"{topic}: message lacks {', '.join(missing)}")
-    return record
+    return channels[topic].check(record)
 
 
 # ------------------------------------------------------------------------------ writer
@@ -385,22 +289,24 @@ class LogWriter:
         The file to create (replaced if present).
     kind
         Which log this is (recorded in the header, checked by :func:`read_log`).
-    topics
-        Channels to register, from :data:`CHANNELS` (default: all of ``kind``'s).
+    channels
+        The channels to register, by topic (default: :data:`RUN_CHANNELS` for a run log;
+        another kind must name its own, e.g. the analysis service's ``/analysis``).
     metadata
         MCAP metadata records, name → string map.
 
     Not thread-safe: write from one thread.
     """
 
-    def __init__(self, path: str | Path, kind: LogKind, *, topics: Sequence[str] | None = None,
+    def __init__(self, path: str | Path, kind: LogKind, *, channels: Mapping[str, ChannelSpec] | None = None,
                  metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
         self.path = Path(path)
         self.kind = LogKind(kind)
-        topics = TOPICS_OF[self.kind] if topics is None else tuple(topics)
-        unknown = [topic for topic in topics if topic not in CHANNELS]
-        if unknown:
-            raise ValueError(f"no channel {', '.join(unknown)}; known: {', '.join(CHANNELS)}")
+        if channels is None:
+            if self.kind is not LogKind.RUN:
+                raise ValueError(f"a {self.kind.value} log needs its channels")
+            channels = RUN_CHANNELS
+        self.channels: Mapping[str, ChannelSpec] = MappingProxyType(dict(channels))
         self._stream: IO[bytes] = open(self.path, "wb")
         self._closed = False
         try:
@@ -408,8 +314,7 @@ class LogWriter:
                                   index_types=IndexType.ALL)
             self._writer.start(profile=PROFILE, library=_library(self.kind))
             self._channels: dict[str, tuple[int, Encoding]] = {}
-            for topic in topics:
-                spec = CHANNELS[topic]
+            for topic, spec in self.channels.items():
                 schema_id = self._writer.register_schema(name=spec.schema["title"], encoding="jsonschema",
                                                          data=json.dumps(spec.schema).encode("utf-8"))
                 channel_id = self._writer.register_channel(topic=topic, message_encoding=spec.encoding.value,
@@ -455,47 +360,6 @@ class LogWriter:
     def __exit__(self, kind: type[BaseException] | None, error: BaseException | None,
                  traceback: TracebackType | None) -> None:
         self.close()
-
-
-def open_log(path: str | Path, kind: LogKind, topics: Sequence[str] | None = None, *,
-             metadata: Mapping[str, Mapping[str, str]] | None = None) -> LogWriter:
-    """A :class:`LogWriter` (the generic entry point)."""
-    return LogWriter(path, kind, topics=topics, metadata=metadata)
-
-
-class AnalysisLogWriter(LogWriter):
-    """Writes ``analysis.mcap``: the /analysis channel, flushed after every record.
-
-    Parameters
-    ----------
-    path
-        Usually :func:`analysis_log_path` of the run log.
-    run_id
-        The analysed run's id (from its /run message or the front publication).
-    run_log
-        The run log analysed, if known (recorded in the metadata ``crystalbox.analysis``).
-    """
-
-    def __init__(self, path: str | Path, *, run_id: str, run_log: str | Path | None = None) -> None:
-        super().__init__(path, LogKind.ANALYSIS, metadata={
-            "crystalbox.analysis": {"run_id": run_id, "run_log": "" if run_log is None else str(run_log)}})
-        self.run_id = run_id
-
-    def write(self, topic: str, record: Mapping[str, Any], *, log_time: int | None = None,
-              publish_time: int | None = None) -> None:
-        """One /analysis record (checked for the required keys), then a flush.
-
-        Non-finite floats anywhere in the record are written as ``"nan"``, ``"inf"``,
-        ``"-inf"`` (:func:`number`; JSON has none), tuples as arrays.
-
-        Raises
-        ------
-        RunLogError
-            If the record lacks a required key.
-        """
-        check_record(topic, dict(record))
-        super().write(topic, json_safe(record), log_time=log_time, publish_time=publish_time)
-        self.flush()
 
 
 # ------------------------------------------------------------------------------ reader
@@ -544,15 +408,31 @@ def _check_header(header: Header, path: Path, kind: LogKind | None) -> tuple[Log
     except ValueError:
         raise RunLogError(f"{path} is a crystalbox log of an unknown kind {match.group(1)!r:.40}") from None
     version = int(match.group(2))
-    if version != LOG_FORMAT_VERSION:
+    if version not in READ_VERSIONS:
         raise RunLogError(f"{path} is a crystalbox {found.value} log of format version {version}; "
-                          f"this crystalbox reads version {LOG_FORMAT_VERSION}")
+                          f"this crystalbox reads versions {', '.join(map(str, READ_VERSIONS))}")
     if kind is not None and found is not kind:
         raise RunLogError(f"{path} is a crystalbox {found.value} log, not a {kind.value} log")
     return found, version
 
 
-def read_log(path: str | Path, kind: LogKind | None = None, *, topics: Iterable[str] | None = None) -> LogContents:
+def _stored_spec(path: Path, channel: Channel, schema: Schema | None) -> ChannelSpec | None:
+    """The spec of a channel the reader was not given, from the file: None if not ours to read."""
+    if schema is None or schema.encoding != "jsonschema" or channel.message_encoding not in set(Encoding):
+        return None
+    try:
+        stored = json.loads(schema.data)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        raise RunLogError(f"{path}: the schema of {channel.topic!r:.60} is not JSON") from None
+    required = stored.get("required", []) if isinstance(stored, dict) else None
+    if not isinstance(required, list) or not all(isinstance(key, str) for key in required):
+        raise RunLogError(f"{path}: the schema of {channel.topic!r:.60} has no valid list of required keys")
+    return ChannelSpec(topic=channel.topic, encoding=Encoding(channel.message_encoding),
+                       schema={"title": schema.name, "required": required})
+
+
+def read_log(path: str | Path, kind: LogKind | None = None, *, topics: Iterable[str] | None = None,
+             channels: Mapping[str, ChannelSpec] | None = None) -> LogContents:
     """Read a crystalbox log front to back, complete or cut short by a kill.
 
     Parameters
@@ -562,27 +442,34 @@ def read_log(path: str | Path, kind: LogKind | None = None, *, topics: Iterable[
     kind
         The kind expected (None: either).
     topics
-        Only these topics (default all); channels this version does not know are skipped.
+        Only these topics (default all).
+    channels
+        Specs of channels beyond :data:`RUN_CHANNELS` (e.g. the analysis service's). A
+        channel without a spec is read by the schema stored in the file (its required
+        keys); one in an encoding other than JSON or msgpack is skipped.
 
     Returns
     -------
     LogContents
         ``truncated`` is True when the file ended before its footer or in a torn record;
-        the messages before that are all there.
+        the messages before that are all there. ``version`` is the file's format version.
 
     Raises
     ------
     RunLogError
-        If the file is not MCAP, not a crystalbox log, of another format version or
-        kind, or holds a message that is not valid in its encoding.
+        If the file is not MCAP, not a crystalbox log, of a format version not in
+        :data:`READ_VERSIONS` or of another kind, or holds a message that is not valid in
+        its encoding or lacks a required key.
     OSError
         If the file cannot be opened.
     """
     path = Path(path)
+    known = {**RUN_CHANNELS, **(channels or {})}
     wanted = None if topics is None else set(topics)
     messages: list[LoggedMessage] = []
     metadata: dict[str, Mapping[str, str]] = {}
-    channels: dict[int, Channel] = {}
+    stored: dict[int, Schema] = {}
+    specs: dict[int, ChannelSpec | None] = {}
     found: tuple[LogKind, int] | None = None
     truncated = False
     with open(path, "rb") as stream:
@@ -593,21 +480,22 @@ def read_log(path: str | Path, kind: LogKind | None = None, *, topics: Iterable[
                     if not isinstance(record, Header):
                         raise RunLogError(f"{path}: an MCAP file must begin with a header")
                     found = _check_header(record, path, kind)
+                elif isinstance(record, Schema):
+                    stored[record.id] = record
                 elif isinstance(record, Channel):
-                    channels[record.id] = record
-                elif isinstance(record, Message):
-                    channel = channels.get(record.channel_id)
-                    if channel is None:
-                        raise RunLogError(f"{path}: message on unknown channel {record.channel_id}")
-                    topic = channel.topic
-                    if topic not in CHANNELS or (wanted is not None and topic not in wanted):
-                        continue  # a channel of a later version: not ours to judge
-                    spec = CHANNELS[topic]
-                    if channel.message_encoding != spec.encoding.value:
-                        raise RunLogError(f"{path}: {topic} has encoding {channel.message_encoding!r:.20}, "
+                    spec = known.get(record.topic)
+                    if spec is not None and record.message_encoding != spec.encoding.value:
+                        raise RunLogError(f"{path}: {record.topic} has encoding {record.message_encoding!r:.20}, "
                                           f"expected {spec.encoding.value}")
-                    decoded = check_record(topic, decode(record.data, spec.encoding, f"{path}: {topic}"))
-                    messages.append(LoggedMessage(topic=topic, record=decoded, data=bytes(record.data),
+                    specs[record.id] = spec or _stored_spec(path, record, stored.get(record.schema_id))
+                elif isinstance(record, Message):
+                    if record.channel_id not in specs:
+                        raise RunLogError(f"{path}: message on unknown channel {record.channel_id}")
+                    spec = specs[record.channel_id]
+                    if spec is None or (wanted is not None and spec.topic not in wanted):
+                        continue
+                    decoded = spec.check(decode(record.data, spec.encoding, f"{path}: {spec.topic}"))
+                    messages.append(LoggedMessage(topic=spec.topic, record=decoded, data=bytes(record.data),
                                                   log_time=record.log_time, publish_time=record.publish_time))
                 elif isinstance(record, Metadata):
                     metadata[str(record.name)] = dict(record.metadata)
@@ -629,20 +517,8 @@ def read_log(path: str | Path, kind: LogKind | None = None, *, topics: Iterable[
                        metadata=MappingProxyType(metadata), truncated=truncated)
 
 
-def read_analysis_log(path: str | Path) -> tuple[Mapping[str, Any], ...]:
-    """The /analysis records of an ``analysis.mcap`` (up to the last complete one).
-
-    Raises
-    ------
-    RunLogError
-        As :func:`read_log`.
-    """
-    return tuple(read_log(path, LogKind.ANALYSIS).records("/analysis"))
-
-
 __all__ = [
-    "ANALYSIS_LOG_NAME", "ANALYSIS_TOPICS", "AnalysisLogWriter", "CHANNELS", "CHUNK_SIZE", "ChannelSpec", "Encoding",
-    "LOG_FORMAT_VERSION", "LogContents", "LogKind", "LogWriter", "LoggedMessage", "NUMBER", "NUMBERS", "PROFILE",
-    "RUN_TOPICS", "RunLogError", "TREE", "analysis_log_path", "check_record", "decode", "encode", "from_number",
-    "json_safe", "number", "open_log", "read_analysis_log", "read_log", "schemas",
+    "ANALYSIS_LOG_NAME", "CHUNK_SIZE", "ChannelSpec", "Encoding", "LOG_FORMAT_VERSION", "LogContents", "LogKind",
+    "LogWriter", "LoggedMessage", "NUMBERS", "PROFILE", "READ_VERSIONS", "RUN_CHANNELS", "RunLogError", "TREE",
+    "analysis_log_path", "check_record", "decode", "encode", "read_log", "schemas",
 ]

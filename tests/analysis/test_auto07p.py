@@ -25,17 +25,17 @@ import pytest
 from analysis import average
 from analysis.auto07p import (
     Auto07pError,
+    AutoEngine,
     AutoSettings,
     auto07p_available,
-    continue_law_with_auto,
-    continue_with_auto,
     equation_file,
     fortran_float,
     parse_diagnostics,
     parse_diagram,
 )
 from analysis.branches import EndReason, PointKind
-from analysis.continuation import ContinuationProblem, continuation, continue_law
+from analysis.continuation import CRYSTALBOX, ContinuationProblem, continuation
+from analysis.engine import Engine, continue_equilibria, continue_law
 from analysis.parameters import continuation_parameter
 
 from .conftest import law, single_oscillator
@@ -94,13 +94,19 @@ def _compare_ends(native, automatic) -> None:
 
 
 def _starts_on(native):
-    """One interior point of every native branch."""
-    return [(b.states[len(b) // 2], float(b.values[len(b) // 2])) for b in native.branches]
+    """One interior point of every native branch, as ``(value, state)``."""
+    return [(float(b.values[len(b) // 2]), b.states[len(b) // 2]) for b in native.branches]
+
+
+def _auto(system, parameter, starts, bounds, *, fixed=None, settings=AutoSettings()):
+    """AUTO-07p through the one continuation call of the engine seam."""
+    problem = ContinuationProblem.of(system, parameter, bounds, fixed)
+    return continue_equilibria(problem, engine=AutoEngine(settings), starts=starts)
 
 
 def test_paper_case_folds_and_hopf_points_agree(auto, paper_system):
     native = continuation(ContinuationProblem.of(paper_system, "k", (0.0, 0.2)))
-    automatic = continue_with_auto(paper_system, "k", _starts_on(native), (0.0, 0.2))
+    automatic = _auto(paper_system, "k", _starts_on(native), (0.0, 0.2))
     assert automatic.engine == "auto07p" and automatic.parameter == "k"
     pairs = _compare_engines(native, automatic, paper_system.size)
     _compare_ends(native, automatic)
@@ -125,7 +131,7 @@ def test_paper_case_folds_and_hopf_points_agree(auto, paper_system):
 def test_uncoupled_branch_ends_at_k_equal_alpha(auto, paper_system):
     fixed = {"c2": 0.0}
     native = continuation(ContinuationProblem.of(paper_system, "k", (0.0, 0.2), fixed))
-    automatic = continue_with_auto(paper_system, "k", _starts_on(native), (0.0, 0.2), fixed=fixed)
+    automatic = _auto(paper_system, "k", _starts_on(native), (0.0, 0.2), fixed=fixed)
     _compare_engines(native, automatic, paper_system.size)  # the folds of the isola
     _compare_ends(native, automatic)
     alpha = paper_system.parameters["alpha0"]
@@ -145,7 +151,7 @@ def test_single_oscillator_branch_is_the_analytic_pitchfork(auto):
     alpha, beta = 0.1, 2.0
     problem = single_oscillator(alpha=alpha, beta=beta)
     system = average(problem, law(problem, "-k*xdot0", k=0.0))
-    result = continue_with_auto(system, "k", [([2 / math.sqrt(beta)], 0.0)], (0.0, 0.2))
+    result = _auto(system, "k", [(0.0, [2 / math.sqrt(beta)])], (0.0, 0.2))
     (branch,) = result.branches
     analytic = 2 * np.sqrt(np.clip(alpha - branch.values, 0.0, None) / (alpha * beta))  # R² = 4(α − k)/(αβ)
     np.testing.assert_allclose(branch.states[:, 0], analytic, atol=1e-7)
@@ -265,18 +271,18 @@ def test_missing_auto_is_reported(monkeypatch, tmp_path):
 
 def test_compile_failure_is_an_error_with_the_compiler_output(auto, paper_system, monkeypatch, tmp_path):
     monkeypatch.setenv("FC", "false")  # a "compiler" that always fails
-    start = ([1.940035844405264, 1.940035844405264, 0.7502452439865159], 0.0)
+    start = (0.0, [1.940035844405264, 1.940035844405264, 0.7502452439865159])
     with pytest.raises(Auto07pError, match="compiling the AUTO equation file failed"):
-        continue_with_auto(paper_system, "k", [start], (0.0, 0.2), settings=AutoSettings(workdir=tmp_path))
+        _auto(paper_system, "k", [start], (0.0, 0.2), settings=AutoSettings(workdir=tmp_path))
 
 
 def test_bad_starts_are_rejected_before_running(paper_system):
     with pytest.raises(ValueError, match="outside the bounds"):
-        continue_with_auto(paper_system, "k", [([1.9, 1.9, 0.75], 0.5)], (0.0, 0.2))
+        _auto(paper_system, "k", [(0.5, [1.9, 1.9, 0.75])], (0.0, 0.2))
     with pytest.raises(ValueError, match="amplitudes must be positive"):
-        continue_with_auto(paper_system, "k", [([0.0, 1.9, 0.75], 0.1)], (0.0, 0.2))
+        _auto(paper_system, "k", [(0.1, [0.0, 1.9, 0.75])], (0.0, 0.2))
     with pytest.raises(ValueError, match="does not depend on"):
-        continue_with_auto(paper_system, "nope", [([1.9, 1.9, 0.75], 0.1)], (0.0, 0.2))
+        _auto(paper_system, "nope", [(0.1, [1.9, 1.9, 0.75])], (0.0, 0.2))
 
 
 @pytest.mark.parametrize(
@@ -287,8 +293,9 @@ def test_bad_starts_are_rejected_before_running(paper_system):
 def test_law_entry_point_matches_the_native_engine(auto, desync_problem, formula, parameter, bounds):
     """Both engines from their own starts (the native multi-start Newton), on the law level."""
     control = law(desync_problem, formula, k=0.01)
-    native = continue_law(desync_problem, control, parameter, bounds)
-    automatic = continue_law_with_auto(desync_problem, control, parameter, bounds)
+    native = continue_law(desync_problem, control, parameter, bounds)  # engine=CRYSTALBOX, the default
+    automatic = continue_law(desync_problem, control, parameter, bounds, engine=AutoEngine())
+    assert type(native) is type(automatic) and native.engine == "crystalbox"
     system, continued = continuation_parameter(desync_problem, control, parameter)
     pairs = _compare_engines(native, automatic, system.size)
     _compare_ends(native, automatic)
@@ -309,3 +316,23 @@ def test_law_entry_point_matches_the_native_engine(auto, desync_problem, formula
     assert payload["engine"] == "auto07p" and payload["parameter"] == parameter
     assert {"param", "states", "stable"} <= set(payload["branches"][0])
     assert all(p["kind"] in {"fold", "hopf", "branch", "endpoint"} for p in payload["special_points"])
+
+
+def test_both_engines_implement_the_one_contract():
+    for engine in (CRYSTALBOX, AutoEngine()):
+        assert isinstance(engine, Engine)
+    assert (CRYSTALBOX.name, AutoEngine.name) == ("crystalbox", "auto07p")
+
+
+def test_missing_auto_is_the_engines_error_naming_what_is_missing(desync_problem, monkeypatch, tmp_path):
+    """Through the same call as the native engine: a clear error, before any start search or build."""
+    monkeypatch.setenv("AUTO_DIR", str(tmp_path))
+    control = law(desync_problem, "-k*xdot0", k=0.03)
+    with pytest.raises(Auto07pError, match=r"AUTO-07p engine cannot run: AUTO-07p library objects not found in .*"
+                                           r"apt-get install auto-07p gfortran"):
+        continue_law(desync_problem, control, "k", (0.0, 0.2), engine=AutoEngine())
+    (tmp_path / "lib").mkdir()
+    (tmp_path / "lib" / "main.o").write_bytes(b"")  # AUTO's objects "found": now the compiler is missing
+    monkeypatch.setenv("FC", "no-such-fortran-compiler")
+    with pytest.raises(Auto07pError, match="no Fortran compiler .no-such-fortran-compiler."):
+        continue_law(desync_problem, control, "k", (0.0, 0.2), engine=AutoEngine())

@@ -24,11 +24,11 @@ from analysis.continuation import (
     ContinuationProblem,
     ContinuationSettings,
     continuation,
-    continue_law,
     iterate_branch,
     iterate_continuation,
     start_points,
 )
+from analysis.engine import continue_law
 from analysis.overrides import apply_overrides
 from analysis.parameters import apply_parameter, continuation_parameter, parameter_names
 from crystalbox import ConfigError

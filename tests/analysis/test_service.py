@@ -3,18 +3,23 @@ and online (a real router and a real service process receiving the front from ``
 
 from __future__ import annotations
 
+import queue
 import shutil
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import matplotlib.image
 import pytest
 
+from analysis.service import serve_fronts
 from coordinator import read_run_log, run
+from coordinator.publication import publish_front
+from coordinator.replay import front_publication
 from crystalbox import load_config
-from crystalbox.io.bus import free_tcp_endpoint
+from crystalbox.io.bus import Bus, free_tcp_endpoint
 from crystalbox.cli import main
 from crystalbox.io.runlog import LogKind, read_log
 from workers.fast import fast_trajectory
@@ -119,3 +124,26 @@ def test_single_law_analysis_of_a_large_network_says_what_to_use(capsys):
     assert main(["analyze", "--law", "k*Xdot", "--problem", preset]) == 2
     error = capsys.readouterr().err.strip()
     assert "\n" not in error and "--report" in error and "100 oscillators" in error
+
+
+def test_serve_fronts_takes_a_published_front_and_answers_with_a_receipt(finished_run):
+    """analysis.service.serve_fronts on a real router: the publisher gets this receiver's receipt."""
+    publication = front_publication(read_run_log(finished_run / "run.mcap"))
+    inbox: queue.Queue = queue.Queue()
+    endpoint = free_tcp_endpoint()
+    with Bus.router(endpoint) as router, Bus.client(endpoint) as service_bus, Bus.client(endpoint) as publisher:
+        declaration = serve_fronts(service_bus, inbox.put, receiver="analysis-test", namespace="h5")
+        try:
+            receipts: tuple = ()
+            deadline = time.monotonic() + READY_TIMEOUT
+            while not receipts and time.monotonic() < deadline:  # until the queryable is routed
+                receipts = publish_front(publisher, publication, namespace="h5", timeout=1.0)
+                if not receipts:
+                    threading.Event().wait(0.05)
+            received = inbox.get(timeout=READY_TIMEOUT)
+        finally:
+            declaration.close()
+        assert router is not None
+    assert [(r.receiver, r.run_id, r.laws) for r in receipts[:1]] == [
+        ("analysis-test", publication.run_id, len(publication.laws))]
+    assert received.run_id == publication.run_id and received.problem_hash == publication.problem_hash

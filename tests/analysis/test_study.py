@@ -17,8 +17,9 @@ from analysis.figures import draw_bifurcation
 from analysis.parameters import continuation_parameter
 from analysis.continuation import ContinuationProblem, continuation
 from analysis.report import analysis_record, stable_intervals, write_report
-from analysis.study import StudySettings, critical_points, locked_at, study_law
-from crystalbox import ControlLaw, Evaluation, Problem, parse_infix
+from analysis.study import Stage, StageStatus, StudySettings, critical_points, locked_at, study_law
+from crystalbox import ControlLaw, CrystalboxError, Evaluation, Problem, parse_infix
+from analysis.log import CHANNELS as ANALYSIS_CHANNELS
 from crystalbox.io.runlog import check_record
 from workers.fast import FastEvaluator
 
@@ -82,7 +83,7 @@ def test_study_confirms_the_fold_by_simulation_and_writes_the_report(desync_prob
         assert image.shape[0] > 200 and image.shape[1] > 300
         assert f"]({figure.name})" in text
     record = analysis_record(study, run_id="run-1", source="cli", report=report.path)
-    check_record("/analysis", record)
+    check_record("/analysis", record, ANALYSIS_CHANNELS)
     assert record["critical_values"][0]["parameter"] in ("k", "c")
 
 
@@ -109,3 +110,26 @@ def test_a_large_network_gets_the_closed_form_prediction_of_r(tmp_path):
     assert nonlinear.order_parameter is None and any("linear law" in note for note in nonlinear.notes)
     text = write_report(tmp_path, problem, [study, nonlinear], title="network").path.read_text(encoding="utf-8")
     assert "predicted mean Kuramoto r" in text and "linear law" in text
+
+
+def test_a_failed_stage_is_data_in_the_study_the_report_and_the_record(desync_problem, tmp_path):
+    """A stage that raises becomes a FAILED StageResult with the error; the others still run."""
+    def no_kernel(problem, candidate):
+        raise CrystalboxError("no simulation kernel in this test")
+
+    settings = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None)
+    study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, trajectory=no_kernel)
+    by_stage = {s.stage: s for s in study.stages}
+    failed = by_stage[Stage.KURAMOTO]
+    assert failed.status is StageStatus.FAILED and failed.value is None
+    assert failed.message == "no simulation kernel in this test"
+    assert study.kuramoto is None and study.unsuccessful == (failed,)
+    assert by_stage[Stage.LAW_CONTINUATION].ok and study.law_continuation is by_stage[Stage.LAW_CONTINUATION].value
+    assert study.analysis is not None and study.critical  # the fold at k = 0.0163 is still found
+    text = write_report(tmp_path, desync_problem, [study], title="t").path.read_text(encoding="utf-8")
+    assert "| Kuramoto order parameter, controlled and uncontrolled | **failed** | no simulation kernel" in text
+    record = analysis_record(study, run_id="run-1", source="cli", report=None)
+    check_record("/analysis", record, ANALYSIS_CHANNELS)
+    assert record["status"] == "ok" and record["message"] == "kuramoto: failed: no simulation kernel in this test"
+    stages = {s["stage"]: s for s in record["stages"]}
+    assert stages["kuramoto"]["status"] == "failed" and stages["law_continuation"]["status"] == "ok"

@@ -85,4 +85,4 @@ def test_contour_data_follow_the_analytic_uncoupled_row(desync_problem):
     # c = 0.022: the sync state is stable below the fold at 0.0163 and the small-R0 state above the Hopf at 0.0312.
     assert np.all(data.stable_count[1][columns > 0.0312] >= 1)
     json_data = data.to_json()
-    assert json_data["components"]["R0"][0][0] is None
+    assert json_data["components"]["R0"][0][0] == "nan"  # crystalbox.records.json_number: no stable state

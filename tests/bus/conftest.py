@@ -6,7 +6,6 @@ import dataclasses
 import logging
 import math
 import subprocess
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -15,6 +14,7 @@ import pytest
 
 from crystalbox import Evaluation, Problem, load_config
 from crystalbox.io.bus import Bus, free_tcp_endpoint
+from crystalbox.io.processes import start_crystalbox, stop_processes
 
 ROOT = Path(__file__).resolve().parents[2]
 WORKER_START_TIMEOUT = 45.0  # a cold numba cache compiles for ~7 s; two processes share two cores
@@ -53,33 +53,21 @@ class WorkerProcess:
 
 @pytest.fixture
 def spawn_worker(router: str, tmp_path: Path) -> Iterator[Callable[..., WorkerProcess]]:
-    """Start ``python -m workers.service`` processes; every one is killed at teardown."""
-    started: list[tuple[WorkerProcess, object]] = []
+    """Start ``crystalbox worker`` processes (the installed command); every one is stopped at teardown."""
+    started: list[WorkerProcess] = []
 
     def spawn(worker_id: str, *, evaluator: str = "fast", namespace: str = "") -> WorkerProcess:
         log_path = tmp_path / f"{worker_id}.log"
-        log = open(log_path, "wb")  # a file, not a pipe: a full pipe would block the worker
-        command = [sys.executable, "-m", "workers.service", "--connect", router, "--worker-id", worker_id,
-                   "--evaluator", evaluator, "--namespace", namespace]
-        process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-                                   stdin=subprocess.DEVNULL)
+        process = start_crystalbox(["worker", "--connect", router, "--worker-id", worker_id, "--evaluator", evaluator,
+                                    "--namespace", namespace], log=log_path)
         worker = WorkerProcess(worker_id=worker_id, process=process, log_path=log_path)
-        started.append((worker, log))
+        started.append(worker)
         return worker
 
     try:
         yield spawn
     finally:
-        for worker, _log in started:
-            if worker.process.poll() is None:
-                worker.process.terminate()
-        for worker, log in started:
-            try:
-                worker.process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                worker.process.kill()
-                worker.process.wait(timeout=10)
-            log.close()
+        stop_processes([worker.process for worker in started], 10.0)
 
 
 class LogEvent(logging.Handler):

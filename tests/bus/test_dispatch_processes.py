@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import threading
@@ -9,7 +10,10 @@ import threading
 import pytest
 
 from crystalbox.corpus import random_laws
-from crystalbox.io.dispatch import Dispatcher, DispatchSettings
+from crystalbox.evaluator import Evaluator, evaluate_pairs
+from crystalbox.io.dispatch import DispatchedEvaluator, DispatchError, Dispatcher, DispatchSettings
+from crystalbox.problem import ConstantFit, ConstantOptimizer
+from workers import LocalEvaluator
 from workers.fast import FastEvaluator
 
 WORKER_START_TIMEOUT = 45.0  # as in conftest: a cold numba cache compiles for ~7 s
@@ -113,3 +117,39 @@ def test_sigterm_withdraws_the_token_and_exits_cleanly(short_problem, bus, spawn
         assert worker.process.wait(timeout=20) == 0
         assert dispatcher.wait_for(lambda live: "w-term" not in live, timeout=10)
     assert "w-term stopped" in worker.log_path.read_text()
+
+
+def test_the_dispatched_evaluator_equals_the_local_one_problem_by_problem(short_problem, laws, bus, spawn_worker,
+                                                                          same):
+    # Two problems in one list of pairs, one of them fitting constants: the protocol's two implementations agree.
+    fitted = dataclasses.replace(short_problem, constant_fit=ConstantFit(optimizer=ConstantOptimizer.BOUNDED,
+                                                                         budget=6))
+    with_constants = [law for law in laws if law.constants][:6]
+    assert with_constants, "the corpus has laws with k"
+    pairs = [(short_problem, law) for law in laws[:40]] + [(fitted, law) for law in with_constants]
+    pairs = pairs[::2] + pairs[1::2]  # interleaved: results must come back in the order given
+    local = LocalEvaluator()
+    assert isinstance(local, Evaluator)
+    expected = evaluate_pairs(local, pairs)
+    # Against independent numbers: the kernel itself, and the constant fit moving k off its start.
+    plain = FastEvaluator(short_problem).evaluate_many([law for problem, law in pairs if problem is short_problem])
+    assert all(same(a, b) for a, b in zip([e for (p, _), e in zip(pairs, expected) if p is short_problem], plain))
+    assert any(e.law.constants != law.constants for (p, law), e in zip(pairs, expected) if p is fitted)
+    spawn_worker("w-a")
+    spawn_worker("w-b")
+    with DispatchedEvaluator(bus, timeout=BATCH_TIMEOUT) as dispatched:
+        assert isinstance(dispatched, Evaluator)
+        assert dispatched.dispatcher(short_problem).wait_for_workers(2, timeout=WORKER_START_TIMEOUT)
+        received = evaluate_pairs(dispatched, pairs)
+        assert dispatched.dispatcher(fitted) is dispatched.dispatcher(fitted)  # one dispatcher per problem
+    assert len(received) == len(pairs) and all(same(a, b) for a, b in zip(received, expected))
+
+
+def test_the_dispatched_evaluator_gives_up_at_its_deadline(short_problem, laws, bus):
+    with DispatchedEvaluator(bus, timeout=0.5) as dispatched:  # nobody serves: no worker was started
+        with pytest.raises(DispatchError, match="still missing after 0.5 s"):
+            dispatched.evaluate(short_problem, laws[:3])
+        with pytest.raises(DispatchError, match="after 0.2 s"):
+            dispatched.evaluate(short_problem, laws[:3], timeout=0.2)
+    with pytest.raises(ValueError, match="timeout"):
+        DispatchedEvaluator(bus, timeout=0.0)

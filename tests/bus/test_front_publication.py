@@ -14,14 +14,14 @@ from pathlib import Path
 
 import pytest
 
-from coordinator import Progress, front_publication, publish_replay, read_run_log, run
-from crystalbox import ProtocolError, law_to_wire, load_config, parse_infix
+from coordinator import Progress, RunSettings, front_publication, publish_front, publish_replay, read_run_log, run
+from coordinator.settings import load_search_config
+from crystalbox import ProtocolError, law_to_wire, parse_infix
 from crystalbox.io.bus import Bus, BusConnectError, free_tcp_endpoint
-from crystalbox.io.dispatch import publish_front
 from crystalbox.io.keys import front_key
 from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, decode_message
+from workers import LocalEvaluator
 from workers.fast import fast_trajectory
-from workers.service import fast_evaluator
 
 ROOT = Path(__file__).resolve().parents[2]
 READY_TIMEOUT = 30.0
@@ -98,7 +98,7 @@ def receiver(tmp_path) -> Iterator:
 
 @pytest.fixture(scope="module")
 def tiny_config():
-    config = load_config(ROOT / "examples" / "sync.toml")
+    config = load_search_config(ROOT / "examples" / "sync.toml")
     problem = config.problem
     simulation = dataclasses.replace(problem.simulation, t_end=20 * 6.283185307179586 / problem.network.omega[0],
                                      n_samples=500)
@@ -108,7 +108,7 @@ def tiny_config():
 
 @pytest.fixture(scope="module")
 def finished_log(tiny_config, tmp_path_factory):
-    result = run(tiny_config, out_dir=tmp_path_factory.mktemp("run"), workers=0, local_evaluator=fast_evaluator)
+    result = run(tiny_config, RunSettings(out_dir=tmp_path_factory.mktemp("run"), workers=0), evaluator=LocalEvaluator())
     return read_run_log(result.run_log)
 
 
@@ -169,8 +169,8 @@ def test_a_run_over_the_bus_publishes_its_front_as_it_ends(tiny_config, receiver
             box["receiver"] = receiver(endpoint)
             assert box["receiver"].line(READY_TIMEOUT) == "ready"
 
-    result = run(tiny_config, out_dir=tmp_path / "out", workers=1, listen=endpoint, progress=progress,
-                 trajectory_function=fast_trajectory, trajectory_points=100, preview_points=20)
+    result = run(tiny_config, RunSettings(out_dir=tmp_path / "out", workers=1, listen=endpoint, trajectory_points=100,
+                                          preview_points=20), progress=progress, trajectory=fast_trajectory)
     log = read_run_log(result.run_log)
     received = json.loads(box["receiver"].line(READY_TIMEOUT))
     assert result.receipts == (FrontReceipt(run_id=log.run_id, receiver="analysis-test", laws=len(log.front)),)

@@ -132,7 +132,7 @@ def _bad_replies(result: EvaluationResult, rng: np.random.Generator, count: int)
     wrong = EvaluationResult(request_id=result.request_id + 1_000_000, problem_hash="f" * 64,
                              worker=result.worker, duration=0.0, results=result.results)
     first = result.results[0]
-    short = CandidateResult(**{**{f: getattr(first, f) for f in CandidateResult.__slots__}, "costs": (1.0,)})
+    short = CandidateResult(task_id=first.task_id, values={**first.values, "costs": (1.0,)})
     variants = [
         wrong.to_bytes(),
         EvaluationResult(request_id=result.request_id, problem_hash="f" * 64, worker=result.worker,

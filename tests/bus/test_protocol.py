@@ -113,6 +113,55 @@ def test_results_round_trip_bit_exactly(costs, omega, steps, k, penalty, duratio
     assert rebuilt.law == law and rebuilt.steps == steps
 
 
+def test_a_result_on_the_wire_is_the_positional_array_of_version_1():
+    """[task_id, costs, omega, amplitude, flags, penalty, penalty_message, steps, rhs_calls, constants],
+    written out by hand: the codec derived from Evaluation keeps the bytes of protocol version 1."""
+    law = ControlLaw(("mul", "k", "xdot0"), (("k", 0.75),))
+    evaluation = Evaluation(law=law, omega=(1.5, math.nan), amplitude=(2.0, 0.001), costs=(0.5, 3.0),
+                            flags=("quenched:1",), penalty="no_frequency", penalty_message="why", steps=40,
+                            rhs_calls=250)
+    result = EvaluationResult(request_id=5, problem_hash=HASH, worker="w-1", duration=0.25,
+                              results=(CandidateResult.of(9, evaluation),))
+    body = {"request_id": 5, "problem_hash": HASH, "worker": "w-1", "duration": 0.25,
+            "results": [[9, [0.5, 3.0], [1.5, math.nan], [2.0, 0.001], ["quenched:1"], "no_frequency", "why", 40,
+                         250, [["k", 0.75]]]]}
+    assert result.to_bytes() == msgpack.packb({"schema": EvaluationResult.SCHEMA, "version": 1, "body": body},
+                                              use_bin_type=True)
+
+
+def _result_body(**item_changes: object) -> bytes:
+    item = [9, [0.5, 3.0], [1.5, 1.4], [2.0, 2.0], [], None, None, 40, 250, [["k", 0.75]]]
+    for index, value in item_changes.items():
+        item[int(index[1:])] = value
+    body = {"request_id": 5, "problem_hash": HASH, "worker": "w-1", "duration": 0.25, "results": [item]}
+    return msgpack.packb({"schema": EvaluationResult.SCHEMA, "version": 1, "body": body}, use_bin_type=True)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"i0": -1}, r"results\[0\].task_id: must be >= 0"),
+    ({"i2": [1.0, "nan"]}, r"results\[0\].omega\[1\]: expected a number, got str"),
+    ({"i3": [1.0] * 1025}, r"results\[0\].amplitude: 1025 entries, more than 1024"),
+    ({"i4": ["x" * 129]}, r"results\[0\].flags\[0\]: longer than 128"),
+    ({"i6": "m" * 4097}, r"results\[0\].penalty_message: longer than 4096"),
+    ({"i7": True}, r"results\[0\].steps: expected an integer, got bool"),
+    ({"i8": -3}, r"results\[0\].rhs_calls: must be >= 0"),
+    ({"i9": [["k", math.nan]]}, r"results\[0\].constants\[0\].value: expected a finite number"),
+    ({"i9": [["k" * 129, 1.0]]}, r"results\[0\].constants\[0\].name: longer than 128"),
+])
+def test_every_field_of_a_result_is_checked_against_the_receivers_limits(changes, message):
+    EvaluationResult.from_bytes(_result_body())  # the unchanged body is valid
+    with pytest.raises(ProtocolError, match=message):
+        EvaluationResult.from_bytes(_result_body(**changes))
+
+
+def test_a_result_with_a_field_too_many_or_too_few_is_refused():
+    body = msgpack.unpackb(_result_body())
+    for item in (body["body"]["results"][0] + [1], body["body"]["results"][0][:-1], []):
+        payload = msgpack.packb({**body, "body": {**body["body"], "results": [item]}})
+        with pytest.raises(ProtocolError, match=r"results\[0\]"):
+            EvaluationResult.from_bytes(payload)
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300))
 def test_random_bytes_never_escape_as_anything_but_protocol_error(data):

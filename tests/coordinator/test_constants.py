@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 
 from crystalbox import parse_config, parse_infix
+from coordinator.settings import search_config
 from crystalbox.config import search_problem
 from crystalbox.problem import ConstantFit, ConstantOptimizer
 from crystalbox.io.protocol import ProblemAnnouncement, problem_hash
@@ -111,9 +112,14 @@ def test_config_keys():
 
     data = tomllib.loads((Path(__file__).resolve().parents[2] / "examples" / "sync.toml").read_text())
     data["gp"].update(constant_optimizer="bounded", constant_budget=7, constant_lower=-2.0, constant_upper=3.0)
-    gp = parse_config(data).gp
+    config = parse_config(data)
+    fit = config.constant_fit
+    assert (fit.optimizer, fit.budget, fit.lower, fit.upper) == (ConstantOptimizer.BOUNDED, 7, -2.0, 3.0)
+    # The coordinator's GPSettings take them from the core's reading, and give the same fit back.
+    gp = search_config(config).gp
     assert (gp.constant_optimizer, gp.constant_budget, gp.constant_lower, gp.constant_upper) == \
         (ConstantOptimizer.BOUNDED, 7, -2.0, 3.0)
+    assert gp.constant_fit == fit == search_problem(config).constant_fit
     with pytest.raises(ConfigError, match="gp.constant_budget must be >= 1"):
         parse_config({**data, "gp": {**data["gp"], "constant_budget": 0}})
     with pytest.raises(ConfigError, match="gp.constant_upper must be >"):

@@ -8,15 +8,14 @@ import random
 import pytest
 
 from coordinator import EvaluationCache, Evolution, evolve, front_json
-from coordinator.run import _search
-from crystalbox import ProblemConfig
-from crystalbox.config import search_problem
+from coordinator.search import search
+from coordinator.settings import SearchConfig
 from crystalbox.io.protocol import problem_hash
-from workers.service import fast_evaluator
+from workers import fast_evaluator
 
 
-def _evolve(config: ProblemConfig) -> Evolution:
-    problem = search_problem(config)
+def _evolve(config: SearchConfig) -> Evolution:
+    problem = config.search_problem
     return evolve(problem, config.gp, fast_evaluator(problem))
 
 
@@ -44,7 +43,7 @@ def test_front_is_canonical_non_dominated_and_distinct(short_desync):
 
 def test_evolution_ignores_other_users_of_the_global_random(short_sync):
     reference = _evolve(short_sync)
-    problem = search_problem(short_sync)
+    problem = short_sync.search_problem
     evaluate = fast_evaluator(problem)
     evolution = Evolution(problem, short_sync.gp)
     while not evolution.done:
@@ -64,16 +63,17 @@ def test_stops_early_once_the_target_is_reached(short_sync):
 
 
 def test_cache_hits_are_counted_and_never_re_evaluated(short_sync):
-    problem = search_problem(short_sync)
+    problem = short_sync.search_problem
     evaluate = fast_evaluator(problem)
     sent: list = []
 
-    def counting(laws, report):
-        sent.extend(laws)
-        report(len(laws))
-        return evaluate(laws)
+    class Counting:  # an Evaluator that keeps what it is sent
+        def evaluate(self, problem_, laws, *, timeout=None):
+            assert problem_ == problem
+            sent.extend(laws)
+            return evaluate(laws)
 
-    _evolution, records = _search(problem, short_sync, counting, lambda: 0, None)
+    records = search(problem, short_sync.gp, Counting()).records
     keys = [(law.tokens, law.constants) for law in sent]
     assert len(keys) == len(set(keys)), "no law is evaluated twice in a run"
     assert sum(r.evaluated for r in records) == len(sent)
@@ -83,7 +83,7 @@ def test_cache_hits_are_counted_and_never_re_evaluated(short_sync):
 
 
 def test_cache_key_includes_the_problem_hash(short_sync):
-    problem = search_problem(short_sync)
+    problem = short_sync.search_problem
     calls = []
 
     def evaluate(laws):
@@ -100,7 +100,7 @@ def test_cache_key_includes_the_problem_hash(short_sync):
 
 
 def test_ask_tell_contract(short_sync):
-    problem = search_problem(short_sync)
+    problem = short_sync.search_problem
     evolution = Evolution(problem, short_sync.gp)
     with pytest.raises(RuntimeError, match="ask"):
         evolution.tell([])

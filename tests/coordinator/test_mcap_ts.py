@@ -19,11 +19,11 @@ from pathlib import Path
 
 import pytest
 
-from coordinator import run
+from coordinator import RunSettings, run
 from coordinator.runlog import SCHEMAS
 from crystalbox.io.runlog import read_log
+from workers import LocalEvaluator
 from workers.fast import fast_trajectory
-from workers.service import fast_evaluator
 
 HERE = Path(__file__).resolve().parent / "mcap_ts"
 FILES = ("package.json", "package-lock.json", "read.mjs")
@@ -57,8 +57,8 @@ def _installed() -> Path:
 def test_the_typescript_reader_sees_what_the_python_reader_sees(short_sync, tmp_path):
     reader = _installed()
     config = dataclasses.replace(short_sync, gp=dataclasses.replace(short_sync.gp, population=10, generations=2))
-    result = run(config, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator,
-                 trajectory_function=fast_trajectory, trajectory_points=150, preview_points=30)
+    result = run(config, RunSettings(out_dir=tmp_path, workers=0, trajectory_points=150, preview_points=30),
+                 evaluator=LocalEvaluator(), trajectory=fast_trajectory)
     done = subprocess.run(["node", str(reader / "read.mjs"), str(result.run_log)], capture_output=True, text=True,
                           timeout=60)
     assert done.returncode == 0, done.stderr
@@ -69,7 +69,8 @@ def test_the_typescript_reader_sees_what_the_python_reader_sees(short_sync, tmp_
         {topic: python.get(topic, 0) for topic in SCHEMAS}
     assert python["/evaluation"] == sum(g.asked for g in result.generations)
     assert python["/generation"] == len(result.generations) and python["/trajectory"] == len(result.front)
-    assert (seen["profile"], seen["library"], seen["compression"]) == ("crystalbox", "crystalbox run log 1", ["zstd"])
+    assert (seen["profile"], seen["library"], seen["compression"]) == \
+        ("crystalbox", "crystalbox run log 2", ["zstd"])
     assert {topic: (c["messageEncoding"], c["schemaEncoding"], c["schemaName"])
             for topic, c in seen["channels"].items()} == \
         {topic: ("msgpack" if topic == "/trajectory" else "json", "jsonschema", schema["title"])

@@ -5,15 +5,14 @@ from __future__ import annotations
 import dataclasses
 
 from coordinator import evolve, front_table
-from crystalbox import load_config
-from crystalbox.config import search_problem
-from workers.service import fast_evaluator
+from coordinator.settings import load_search_config
+from workers import fast_evaluator
 
 from ..conftest import EXAMPLES
 
 
 def test_three_objective_search_on_a_small_population():
-    config = load_config(EXAMPLES / "network-global-100.toml")
+    config = load_search_config(EXAMPLES / "network-global-100.toml")
     problem = config.problem
     # the preset's first 10 oscillators on a short window: the same kind of problem, fast
     n = 10
@@ -29,7 +28,7 @@ def test_three_objective_search_on_a_small_population():
             problem.simulation, t_end=100.0, n_samples=1001)),
         gp=dataclasses.replace(config.gp, population=12, generations=2, constant_budget=3),
     )
-    search = search_problem(small)
+    search = small.search_problem
     evolution = evolve(search, small.gp, fast_evaluator(search))
     front = evolution.front()
     assert front and all(len(member.costs) == 3 for member in front)

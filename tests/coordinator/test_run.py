@@ -6,27 +6,25 @@ import dataclasses
 import json
 import signal
 import subprocess
-import sys
 import threading
-from pathlib import Path
 
 import pytest
 
-from coordinator import Progress, format_replay, read_run_log, run
+from coordinator import Progress, RunSettings, SearchObserver, format_replay, read_run_log, run
+from crystalbox.errors import ConfigError
 from crystalbox.io.bus import free_tcp_endpoint
-from crystalbox.config import ConstantOptimizer
 from crystalbox.io.dispatch import DispatchSettings
-from workers.service import fast_evaluator
+from crystalbox.io.processes import start_crystalbox
+from crystalbox.problem import ConstantOptimizer
+from workers import LocalEvaluator
 
-ROOT = Path(__file__).resolve().parents[2]
-WORKER_START_TIMEOUT = 60.0
 
 
 def test_in_process_run_writes_the_same_front_twice(short_sync, tmp_path):
     reports: list[Progress] = []
-    first = run(short_sync, out_dir=tmp_path / "a", workers=0, local_evaluator=fast_evaluator,
+    first = run(short_sync, RunSettings(out_dir=tmp_path / "a", workers=0), evaluator=LocalEvaluator(),
                 progress=reports.append)
-    second = run(short_sync, out_dir=tmp_path / "b", workers=0, local_evaluator=fast_evaluator)
+    second = run(short_sync, RunSettings(out_dir=tmp_path / "b", workers=0), evaluator=LocalEvaluator())
     text = first.front_json.read_bytes()
     assert text == second.front_json.read_bytes()
     records = json.loads(text)
@@ -45,13 +43,21 @@ def test_in_process_run_writes_the_same_front_twice(short_sync, tmp_path):
 
 
 def test_overrides_and_invalid_calls(short_sync, tmp_path):
-    result = run(short_sync, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator, population=10,
-                 generations=1, seed=7)
+    result = run(short_sync, RunSettings(out_dir=tmp_path, workers=0, population=10, generations=1, seed=7),
+                 evaluator=LocalEvaluator())
     assert result.seed == 7 and result.generations[0].asked == 10 and len(result.generations) == 2
-    with pytest.raises(ValueError, match="local_evaluator"):
-        run(short_sync, out_dir=tmp_path, workers=0)
-    with pytest.raises(ValueError, match="population"):
-        run(short_sync, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator, population=1)
+    with pytest.raises(ValueError, match="evaluator="):
+        run(short_sync, RunSettings(out_dir=tmp_path, workers=0))
+    with pytest.raises(ValueError, match="a run over the bus dispatches"):
+        run(short_sync, RunSettings(out_dir=tmp_path, workers=2), evaluator=LocalEvaluator())
+    for bad, message in (({"population": 1}, "population must be >= 2, got 1"),
+                         ({"generations": -1}, "generations must be >= 0, got -1"),
+                         ({"workers": -2}, "workers must be >= 0, got -2"),
+                         ({"seed": "7"}, "seed must be an integer, got '7'"),
+                         ({"preview_points": 1}, "preview_points must be >= 2, got 1"),
+                         ({"measure": "fft"}, "measure must be one of")):
+        with pytest.raises(ConfigError, match=message):
+            RunSettings(out_dir=tmp_path, **bad)
 
 
 @pytest.mark.slow
@@ -59,17 +65,21 @@ def test_front_is_byte_identical_in_process_one_two_workers_and_a_worker_killed(
     config = dataclasses.replace(short_sync, gp=dataclasses.replace(
         short_sync.gp, population=16, generations=2, constant_optimizer=ConstantOptimizer.BOUNDED,
         constant_budget=8))
-    reference = run(config, out_dir=tmp_path / "in-process", workers=0, local_evaluator=fast_evaluator)
+    reference = run(config, RunSettings(out_dir=tmp_path / "in-process", workers=0), evaluator=LocalEvaluator())
     expected = reference.front_json.read_bytes()
     assert any(record["constants"] for record in json.loads(expected)), "the front holds a law with k fitted"
     for count in (1, 2):
-        result = run(config, out_dir=tmp_path / f"workers-{count}", workers=count, listen=free_tcp_endpoint())
+        result = run(config, RunSettings(out_dir=tmp_path / f"workers-{count}", workers=count,
+                                         listen=free_tcp_endpoint()))
         assert result.front_json.read_bytes() == expected, f"{count} worker(s)"
+        # The pool is `crystalbox worker` processes started through the installed command, one log each.
+        logs = sorted(p.name for p in (tmp_path / f"workers-{count}" / "logs").iterdir())
+        assert logs == [f"worker-{i}.log" for i in range(count)]
+        assert "serving" in (tmp_path / f"workers-{count}" / "logs" / "worker-0.log").read_text()
 
     # Two external workers; the victim is SIGKILLed with a request in flight in generation 1.
     endpoint = free_tcp_endpoint()
     processes: dict[str, subprocess.Popen] = {}
-    logs = []
     armed = threading.Event()
     killed = threading.Event()
 
@@ -84,13 +94,10 @@ def test_front_is_byte_identical_in_process_one_two_workers_and_a_worker_killed(
 
     try:
         for name in ("victim", "survivor"):
-            log = open(tmp_path / f"{name}.log", "wb")
-            logs.append(log)
-            processes[name] = subprocess.Popen(
-                [sys.executable, "-m", "workers.service", "--connect", endpoint, "--worker-id", name],
-                cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        result = run(config, out_dir=tmp_path / "killed", workers=2, no_workers=True, listen=endpoint,
-                     dispatch_settings=DispatchSettings(batch_size=2, request_timeout=30.0),
+            processes[name] = start_crystalbox(["worker", "--connect", endpoint, "--worker-id", name],
+                                               log=tmp_path / f"{name}.log")
+        result = run(config, RunSettings(out_dir=tmp_path / "killed", workers=2, no_workers=True, listen=endpoint,
+                                         dispatch=DispatchSettings(batch_size=2, request_timeout=30.0)),
                      progress=on_progress, on_send=on_send)
         assert killed.is_set(), "the victim received work in generation 1 and was killed"
         assert processes["victim"].wait(timeout=10) == -signal.SIGKILL
@@ -115,5 +122,50 @@ def test_front_is_byte_identical_in_process_one_two_workers_and_a_worker_killed(
             if process.poll() is None:
                 process.kill()
             process.wait(timeout=10)
-        for log in logs:
-            log.close()
+
+
+class Recorder(SearchObserver):
+    """Every notification, in order, as (name, generation or None)."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[str, int | None]] = []
+        self.told = []
+        self.front = None
+
+    def generation_asked(self, asked) -> None:
+        self.calls.append(("asked", asked.generation))
+
+    def evaluations_done(self, done) -> None:
+        self.calls.append(("done", done.generation))
+
+    def generation_told(self, told) -> None:
+        self.calls.append(("told", told.generation))
+        self.told.append(told)
+
+    def front_final(self, front) -> None:
+        self.calls.append(("front", None))
+        self.front = front
+
+
+def test_observers_see_the_loop_in_order_and_the_log_is_one_of_them(short_sync, tmp_path):
+    recorder = Recorder()
+    result = run(short_sync, RunSettings(out_dir=tmp_path / "a", workers=0, log=False), evaluator=LocalEvaluator(),
+                 observers=[recorder])
+    assert result.run_log is None and not (tmp_path / "a" / "run.mcap").exists()
+    generations = short_sync.gp.generations + 1
+    # Per generation: asked, one or more slices done, told; the front once, at the end.
+    names = [name for name, _ in recorder.calls]
+    assert names.count("asked") == names.count("told") == generations and names[-1] == "front"
+    for g in range(generations):
+        mine = [name for name, generation in recorder.calls if generation == g]
+        assert mine[0] == "asked" and mine[-1] == "told" and set(mine[1:-1]) == {"done"}
+    assert recorder.front == result.front
+    assert tuple(t.record for t in recorder.told) == result.generations
+    assert all(t.workers is None and len(t.laws) == len(t.evaluations) == t.record.asked for t in recorder.told)
+    # The same run with the log: the log observer wrote what the recorder saw.
+    logged = run(short_sync, RunSettings(out_dir=tmp_path / "b", workers=0), evaluator=LocalEvaluator())
+    assert logged.front_json.read_bytes() == result.front_json.read_bytes()
+    log = read_run_log(logged.run_log)
+    assert [r.generation for r in log.generations] == [t.generation for t in recorder.told]
+    assert [r.evaluated for r in log.generations] == [t.record.evaluated for t in recorder.told]
+    assert sum(m.topic == "/evaluation" for m in log.messages) == sum(len(t.laws) for t in recorder.told)

@@ -18,22 +18,16 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from coordinator import Progress, run
+from coordinator import Progress, RunSettings, run
 from coordinator.replay import RunLogError, format_replay, read_run_log, replay_json
 from coordinator.runlog import SCHEMAS, subsample_indices
 from crystalbox import cli
-from crystalbox.config import search_problem
 from crystalbox.frequency import kuramoto_order_parameter
-from crystalbox.io.runlog import (
-    AnalysisLogWriter,
-    LogKind,
-    analysis_log_path,
-    json_safe,
-    read_analysis_log,
-    read_log,
-)
+from analysis.log import AnalysisLogWriter, read_analysis_log
+from crystalbox.io.runlog import LOG_FORMAT_VERSION, LogKind, analysis_log_path, read_log
+from crystalbox.records import json_data
+from workers import LocalEvaluator
 from workers.fast import fast_trajectory
-from workers.service import fast_evaluator
 
 ROOT = Path(__file__).resolve().parents[2]
 KILL_DEADLINE = 60.0
@@ -51,9 +45,9 @@ def config(short_sync):
 
 @pytest.fixture(scope="module")
 def uninterrupted(config, tmp_path_factory):
-    return run(config, out_dir=tmp_path_factory.mktemp("a"), workers=0, local_evaluator=fast_evaluator,
-               config_toml="# the text\n", trajectory_function=fast_trajectory, trajectory_points=POINTS,
-               preview_points=PREVIEW)
+    return run(config, RunSettings(out_dir=tmp_path_factory.mktemp("a"), workers=0, config_toml="# the text\n",
+                                   trajectory_points=POINTS, preview_points=PREVIEW),
+               evaluator=LocalEvaluator(), trajectory=fast_trajectory)
 
 
 def _stop_at(generation: int):
@@ -94,7 +88,7 @@ def test_every_channel_has_its_schema_and_the_file_is_chunked_zstd_and_indexed(u
 
 
 def test_trajectories_are_the_front_laws_subsampled(config, uninterrupted):
-    problem = search_problem(config)
+    problem = config.search_problem
     log = read_run_log(uninterrupted.front_json.parent / "run.mcap")
     previews = read_log(log.path, topics=["/trajectory/preview"]).records("/trajectory/preview")
     assert [t["law"] for t in log.trajectories] == [m["law"] for m in log.front]
@@ -176,7 +170,7 @@ def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tm
     assert analysis_log_path(run_log) == tmp_path / "analysis.mcap"
     stored = [dict(r) for r in read_analysis_log(tmp_path / "analysis.mcap")]
     assert stored[0]["equilibria"][1]["state"] == [0.0, 0.0, "nan"]  # JSON has no NaN: the log's convention
-    records = json_safe(records)
+    records = json_data(records)
     assert stored == records
     assert read_analysis_log(tmp_path / "analysis.mcap")[0]["continuation"][0]["special_points"][0]["kind"] == "fold"
     contents = read_log(tmp_path / "analysis.mcap")
@@ -203,7 +197,7 @@ def _foreign_mcap(path: Path, *, profile: str, library: str) -> None:
 
 @pytest.mark.parametrize("case, expected", [
     ("text", "is not an MCAP file"),
-    ("version", "of format version 2; this crystalbox reads version 1"),
+    ("version", "of format version 3; this crystalbox reads versions 1, 2"),
     ("profile", "is an MCAP file but not a crystalbox log"),
     ("missing", "No such file"),
 ])
@@ -212,7 +206,7 @@ def test_replay_of_a_bad_file_is_a_one_line_error_and_exit_2(case, expected, tmp
     if case == "text":
         path.write_text("generation,best\n0,0.5\n" * 20)
     elif case == "version":
-        _foreign_mcap(path, profile="crystalbox", library="crystalbox run log 2")
+        _foreign_mcap(path, profile="crystalbox", library="crystalbox run log 3")
     elif case == "profile":
         _foreign_mcap(path, profile="ros2", library="rosbag2")
     assert cli.main(["replay", str(path)]) == 2
@@ -228,7 +222,7 @@ def test_each_generation_is_on_disk_while_the_writer_is_open(config, tmp_path):
         if report.generation not in seen:  # the first report of a generation: the previous one is told
             seen[report.generation] = [r.generation for r in read_run_log(tmp_path / "run.mcap").generations]
 
-    run(config, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator, progress=progress)
+    run(config, RunSettings(out_dir=tmp_path, workers=0), evaluator=LocalEvaluator(), progress=progress)
     assert seen == {g: list(range(g)) for g in range(config.gp.generations + 1)}
 
 
@@ -248,19 +242,19 @@ def test_a_truncated_log_reads_up_to_its_last_complete_generation(uninterrupted,
 
 def test_resume_after_a_stop_gives_the_byte_identical_front(config, uninterrupted, tmp_path):
     with pytest.raises(Stop):
-        run(config, out_dir=tmp_path / "b", workers=0, local_evaluator=fast_evaluator, progress=_stop_at(3))
+        run(config, RunSettings(out_dir=tmp_path / "b", workers=0), evaluator=LocalEvaluator(), progress=_stop_at(3))
     old = read_run_log(tmp_path / "b" / "run.mcap")
     assert [r.generation for r in old.generations] == [0, 1, 2] and old.front is None
-    resumed = run(config, out_dir=tmp_path / "c", workers=0, local_evaluator=fast_evaluator,
-                  resume=tmp_path / "b" / "run.mcap")
+    resumed = run(config, RunSettings(out_dir=tmp_path / "c", workers=0, resume=tmp_path / "b" / "run.mcap"),
+                  evaluator=LocalEvaluator())
     assert resumed.front_json.read_bytes() == uninterrupted.front_json.read_bytes()
     assert (resumed.evaluations, resumed.cache_hits) == (uninterrupted.evaluations, uninterrupted.cache_hits)
     log = read_run_log(tmp_path / "c" / "run.mcap")
     assert log.run["resumed_from"]["run_id"] == old.run_id and log.run["resumed_from"]["generation"] == 2
     assert [r.generation for r in log.generations] == list(range(config.gp.generations + 1))
     # Resuming the finished log in place continues nothing and rewrites the same front.
-    again = run(config, out_dir=tmp_path / "c", workers=0, local_evaluator=fast_evaluator,
-                resume=tmp_path / "c" / "run.mcap")
+    again = run(config, RunSettings(out_dir=tmp_path / "c", workers=0, resume=tmp_path / "c" / "run.mcap"),
+                evaluator=LocalEvaluator())
     assert again.front_json.read_bytes() == uninterrupted.front_json.read_bytes()
 
 
@@ -270,15 +264,15 @@ def test_resume_from_a_log_truncated_after_generation_2(config, uninterrupted, t
                if (tmp_path / "cut.mcap").write_bytes(data[:n])
                and len(read_run_log(tmp_path / "cut.mcap").generations) == 3)
     assert cut
-    resumed = run(config, out_dir=tmp_path / "d", workers=0, local_evaluator=fast_evaluator,
-                  resume=tmp_path / "cut.mcap")
+    resumed = run(config, RunSettings(out_dir=tmp_path / "d", workers=0, resume=tmp_path / "cut.mcap"),
+                  evaluator=LocalEvaluator())
     assert resumed.front_json.read_bytes() == uninterrupted.front_json.read_bytes()
 
 
 def test_resume_refuses_other_settings(config, uninterrupted, tmp_path):
     with pytest.raises(RunLogError, match="population"):
-        run(config, out_dir=tmp_path, workers=0, local_evaluator=fast_evaluator, population=12,
-            resume=uninterrupted.front_json.parent / "run.mcap")
+        run(config, RunSettings(out_dir=tmp_path, workers=0, population=12,
+                                resume=uninterrupted.front_json.parent / "run.mcap"), evaluator=LocalEvaluator())
 
 
 _CHILD = """
@@ -286,18 +280,16 @@ import sys, time
 sys.path.insert(0, {tests!r})
 from conftest import shorten
 from crystalbox import load_config
-from coordinator import run
-from workers.service import fast_evaluator
+from coordinator import RunSettings, run
+from workers import LocalEvaluator
 
-def slow(problem):
-    evaluate = fast_evaluator(problem)
-    def slowly(laws):
+class Slow(LocalEvaluator):
+    def evaluate(self, problem, laws, *, timeout=None):
         time.sleep(0.3)  # make a generation last long enough to be killed in the middle of it
-        return evaluate(laws)
-    return slowly
+        return super().evaluate(problem, laws, timeout=timeout)
 
 config = shorten(load_config({sync!r}), population=16, generations=4, target=None)
-run(config, out_dir={out!r}, workers=0, local_evaluator=slow)
+run(config, RunSettings(out_dir={out!r}, workers=0), evaluator=Slow())
 """
 
 
@@ -331,6 +323,72 @@ def test_resume_after_kill_9_mid_generation(config, uninterrupted, tmp_path):
             process.wait(timeout=10)
     killed = read_run_log(out / "run.mcap")
     assert killed.truncated and killed.front is None and len(killed.generations) in (3, 4)
-    resumed = run(config, out_dir=tmp_path / "resumed", workers=0, local_evaluator=fast_evaluator,
-                  resume=out / "run.mcap")
+    resumed = run(config, RunSettings(out_dir=tmp_path / "resumed", workers=0, resume=out / "run.mcap"),
+                  evaluator=LocalEvaluator())
     assert resumed.front_json.read_bytes() == uninterrupted.front_json.read_bytes()
+
+
+# ------------------------------------------------------------------------------ format version 1
+
+V1_LOG = ROOT / "tests" / "data" / "run-v1.mcap"
+V1_FRONT = ROOT / "tests" / "data" / "run-v1-front.json"
+# How the previous release made V1_LOG and V1_FRONT (tests/data/README.md).
+V1_COMMAND = ["run", str(ROOT / "examples" / "sync.toml"), "--population", "16", "--generations", "1", "--seed", "3",
+              "--workers", "0"]
+
+
+def test_a_version_1_log_is_replayed(capsys):
+    assert read_log(V1_LOG).version == 1 and LOG_FORMAT_VERSION == 2
+    log = read_run_log(V1_LOG)
+    assert log.run["format_version"] == 1 and not log.truncated and [r.generation for r in log.generations] == [0]
+    assert list(log.front) == json.loads(V1_FRONT.read_text())
+    assert log.generations[0].best_costs == (0.0, 2.0) and log.evaluations == 15 and log.cache_hits == 1
+    assert cli.main(["replay", str(V1_LOG)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"run {log.run_id}: two-vdp-sync, seed 3, 1 complete generation(s)\n")
+    assert out.endswith("final front:\n  0, 2  -xdot0\n  0, 2  -xdot1\n  0, 2  sin(xdot1)\n"
+                        "trajectories of 3 front law(s), 2000 of 40000 samples each (/trajectory)\n")
+    assert cli.main(["replay", str(V1_LOG), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["front"] == json.loads(V1_FRONT.read_text())
+
+
+def test_resuming_a_version_1_log_gives_its_byte_identical_front(tmp_path, capsys):
+    old = tmp_path / "old" / "run.mcap"
+    old.parent.mkdir()
+    old.write_bytes(V1_LOG.read_bytes())
+    assert cli.main([*V1_COMMAND, "--out", str(tmp_path / "new"), "--resume", str(old)]) == 0
+    capsys.readouterr()
+    assert (tmp_path / "new" / "front.json").read_bytes() == V1_FRONT.read_bytes()
+    resumed = read_log(tmp_path / "new" / "run.mcap")
+    assert resumed.version == 2 and resumed.records("/run")[0]["format_version"] == 2
+    assert resumed.records("/run")[0]["resumed_from"]["run_id"] == read_run_log(V1_LOG).run_id
+    # The carried-over /evaluation messages are the version-1 bytes, still readable as version 2 records.
+    assert [m.data for m in resumed.messages if m.topic == "/evaluation"] == \
+        [m.data for m in read_log(V1_LOG).messages if m.topic == "/evaluation"]
+
+
+def _v1_analysis_log(path: Path, record: dict) -> None:
+    """An analysis log as version 1 wrote it: its header and a stored schema naming the required keys."""
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="crystalbox", library="crystalbox analysis log 1")
+        schema = writer.register_schema(name="crystalbox.Analysis", encoding="jsonschema",
+                                        data=json.dumps({"required": ["run_id", "law", "status"]}).encode())
+        channel = writer.register_channel(topic="/analysis", message_encoding="json", schema_id=schema)
+        writer.add_message(channel_id=channel, log_time=1, data=json.dumps(record).encode(), publish_time=1)
+        writer.finish()
+
+
+def test_null_numbers_of_a_version_1_analysis_log_are_read_as_nan(tmp_path):
+    """Version 1 of the analysis service wrote some non-finite numbers as null."""
+    run_log = tmp_path / "run.mcap"
+    run_log.write_bytes(V1_LOG.read_bytes())
+    record = {"run_id": "r", "status": "ok", "law": {"tree": {"tokens": ["xdot0"], "constants": {}}, "infix": "xdot0"},
+              "critical_values": [{"parameter": "k", "value": None, "meaning": "not located"}]}
+    _v1_analysis_log(analysis_log_path(run_log), record)
+    log = read_run_log(run_log)
+    assert log.analysis_version == 1 and log.analysis == (record,)
+    assert "  [ok] xdot0; k = nan: not located\n" in format_replay(log)
+    _v1_analysis_log(analysis_log_path(run_log), {key: value for key, value in record.items() if key != "law"})
+    with pytest.raises(RunLogError, match="/analysis: message lacks law"):  # the schema stored in the file
+        read_run_log(run_log)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -92,6 +93,30 @@ def test_bad_config_key_exits_2(tmp_path):
     assert "oscillators.alpha must be >= 0, got -0.1" in result.stderr
 
 
+def test_run_checks_gp_and_its_overrides_exits_2(tmp_path):
+    typo = tmp_path / "typo.toml"
+    typo.write_text((ROOT / "examples" / "sync.toml").read_text().replace("population = 500", "populaton = 500"))
+    result = run("run", str(typo), "--workers", "0", "--out", str(tmp_path / "out"))
+    assert result.returncode == 2 and result.stdout == ""
+    assert "unknown key gp.populaton (did you mean gp.population?)" in result.stderr
+    assert run("evaluate", str(typo), "--", "0").returncode == 0  # [gp] is the search's, not evaluate's
+    small = run("run", "examples/sync.toml", "--workers", "0", "--population", "1", "--out", str(tmp_path / "o"))
+    assert small.returncode == 2 and "population must be >= 2, got 1" in small.stderr
+    worker = run("worker", "--connect", "tcp/127.0.0.1:9", "--worker-id", "w", "--procs", "2")
+    assert worker.returncode == 2 and "--worker-id names one process" in worker.stderr
+
+
+def test_the_process_starter_runs_the_installed_command(tmp_path):
+    from crystalbox.io.processes import crystalbox_command, start_crystalbox, stop_processes
+
+    assert crystalbox_command() == [str(CRYSTALBOX)]  # the console script beside this interpreter
+    log = tmp_path / "logs" / "version.log"
+    process = start_crystalbox(["--version"], log=log, environment={"CRYSTALBOX_TEST_MARK": "1"})
+    assert process.wait(timeout=60) == 0
+    assert log.read_text().startswith("crystalbox ")
+    assert stop_processes([process], 1.0) == [0]
+
+
 def test_analyze_json_has_the_documented_keys():
     result = run("analyze", "--law=-k*xdot0", "--problem", "examples/desync.toml", "--const", "k=0.05", "--json")
     assert result.returncode == 0, result.stderr
@@ -151,6 +176,11 @@ def test_run_writes_a_front_and_a_log_that_replay_reads(short_sync, tmp_path):
     result = run("run", str(short_sync), "--workers", "0", "--population", "16", "--generations", "2",
                  "--seed", "5", "--out", str(out))
     assert result.returncode == 0, result.stderr
+    # stderr is not a terminal here: plain progress lines, one per generation, no live display.
+    lines = [line for line in result.stderr.splitlines() if line.startswith("generation ")]
+    told = int(re.search(r"(\d+) generation\(s\)", result.stdout).group(1))  # the preset's target may stop it early
+    assert [line.split(":")[0] for line in lines] == [f"generation {g}/2" for g in range(told)]
+    assert all("16/16 evaluated" in line and "0 workers" in line for line in lines) and "\x1b[" not in result.stderr
     front = json.loads((out / "front.json").read_text())
     assert front and all(set(m) >= {"law", "tree", "length", "constants", "costs", "flags"} for m in front)
     replay = run("replay", str(out / "run.mcap"), "--json")

@@ -8,6 +8,7 @@ import tomllib
 
 import pytest
 
+from coordinator.settings import load_search_config, search_config
 from crystalbox import ConfigError, CostKind, FrequencyMeasure, load_config, parse_config
 from crystalbox.config import ConstantOptimizer
 
@@ -15,7 +16,7 @@ from ..conftest import EXAMPLES
 
 
 def test_sync_preset_is_the_papers_table(sync_config):
-    problem, gp = sync_config.problem, sync_config.gp
+    problem, gp = sync_config.problem, search_config(sync_config).gp
     net = problem.network
     assert net.omega == (math.log(4), math.log(4) + 0.04)
     assert net.alpha == (0.1, 0.1) and net.beta == (1.0, 1.0)
@@ -41,7 +42,7 @@ def test_desync_preset_differs_only_where_the_paper_says(desync_config, sync_con
     net = desync_config.problem.network
     assert net.omega == (math.log(4), math.log(4) + 0.015)
     assert desync_config.problem.objectives.costs == (CostKind.EXP_NEG_ABS_FREQ_DIFF, CostKind.LENGTH)
-    assert desync_config.gp.seed == 2590675513212712687
+    assert search_config(desync_config).gp.seed == 2590675513212712687
     assert desync_config.problem.simulation == sync_config.problem.simulation
     assert net.epsilon == sync_config.problem.network.epsilon
 
@@ -80,7 +81,7 @@ _DELETE = object()
         ("coupling.epsilon", [[1.0, 0.0], [0.0, "x"]], r"coupling\.epsilon\[1\]\[1\] must be a number"),
         ("control.sensors", ["xdot0", "xdot7"], r"control\.sensors\[1\]: sensor 'xdot7' refers to oscillator 7"),
         ("control.sensors", ["velocity"], r"control\.sensors\[0\]: sensor 'velocity' is not a state component"),
-        ("control.functions", ["add", "tanh"], r"control\.functions\[1\] must be one of"),
+        ("control.functions", ["add", "no_such_function"], r"control\.functions\[1\] must be one of"),
         ("control.constants", ["xdot0"], r"clashes with a sensor"),
         ("simulation.t_end", -5.0, r"simulation\.t_end must be > simulation\.t_start"),
         ("simulation.n_samples", 2.5, r"simulation\.n_samples must be an integer, got 2\.5"),
@@ -100,8 +101,21 @@ _DELETE = object()
     ],
 )
 def test_bad_values_name_the_key_and_the_value(path, value, message):
+    # [gp] beyond the constant fit is the search's: checked when a search reads the configuration.
     with pytest.raises(ConfigError, match=message):
-        parse_config(_with(path, value))
+        search_config(parse_config(_with(path, value)))
+
+
+def test_the_core_leaves_gp_to_the_search_and_the_search_rejects_a_typo(tmp_path):
+    data = _with("gp.populaton", 10)
+    config = parse_config(data)  # crystalbox evaluate / analyze: [gp] is not theirs
+    assert config.gp_table["populaton"] == 10 and config.constant_fit.optimizer is ConstantOptimizer.LEASTSQ
+    typo = tmp_path / "typo.toml"
+    typo.write_text((EXAMPLES / "sync.toml").read_text().replace("population = 500", "populaton = 500"))
+    with pytest.raises(ConfigError, match=r"typo\.toml: unknown key gp\.populaton \(did you mean gp\.population\?\)"):
+        load_search_config(typo)
+    with pytest.raises(ConfigError, match=r"gp\.seed is required"):
+        search_config(parse_config(_with("gp.seed", _DELETE)))
 
 
 def test_scalar_parameters_apply_to_every_oscillator_and_defaults_fill_in():

@@ -54,10 +54,7 @@ def _trees():
 def test_program_interpreter_computes_what_the_law_says(tokens, state, k):
     law = make_law(tokens, {"k": k, "c": 0.5}, primitives=EVERYTHING)
     program = compile_program(law, POSITIONS)
-    try:
-        expected = law_function(law, POSITIONS)(state)
-    except OverflowError:
-        expected = math.inf  # the kernel carries it as a non-finite value instead
+    expected = law_function(law, POSITIONS)(state)  # ±inf/NaN where the floats end, as the kernel's
     got = kernel.control_value(program.ops, program.args, program.constants, np.array(state), np.empty(1),
                                 np.empty(len(law.tokens)))
     if math.isfinite(expected) and abs(expected) < 1e300:
