@@ -7,10 +7,11 @@ the detuning (Adler). :func:`confirm_critical_values` checks each prediction by
 simulating the full network just below and just above ``p*`` and asking whether the
 predicted observable flips there, and in the predicted direction.
 
-The simulations go through an injected ``evaluate(pairs) -> list[Evaluation]``: the
-command line passes the workers' fast evaluator or the bus dispatcher, tests pass the
+The simulations go through an injected :class:`crystalbox.evaluator.Evaluator`: the
+command line passes the in-process kernel (``workers.LocalEvaluator``) or the bus
+(``crystalbox.io.dispatch.DispatchedEvaluator``), tests may pass one built on the
 reference :func:`crystalbox.evaluate`. All pairs of one call are submitted in one batch
-so that a dispatcher can spread them over the worker pool. Nothing here touches the bus,
+per problem so that a dispatcher can spread them over the worker pool. Nothing here touches the bus,
 files or the clock.
 
 Observables
@@ -37,10 +38,8 @@ from dataclasses import dataclass
 
 from crystalbox import ControlLaw, Evaluation, Problem
 from crystalbox.evaluation import NO_FREQUENCY
+from crystalbox.evaluator import Evaluator, evaluate_pairs
 from crystalbox.records import json_number
-
-Evaluator = Callable[[Sequence[tuple[Problem, ControlLaw]]], list[Evaluation]]
-"""Scores a batch of (problem, law) pairs, in order."""
 
 Apply = Callable[[float], tuple[Problem, ControlLaw]]
 """The full problem and law at a value of the continuation parameter."""
@@ -284,7 +283,7 @@ def _sentence(critical: CriticalValue, below: SideCheck, above: SideCheck, confi
 def confirm_critical_values(
     criticals: Sequence[CriticalValue],
     apply: Apply,
-    evaluate: Evaluator,
+    evaluator: Evaluator,
     settings: ConfirmationSettings = ConfirmationSettings(),
 ) -> tuple[Confirmation, ...]:
     """Simulate just below and just above each critical value and check the predicted flip.
@@ -295,9 +294,9 @@ def confirm_critical_values(
         Predicted critical values of one continuation parameter.
     apply
         ``apply(value) -> (problem, law)``: the full problem and law at a parameter value.
-    evaluate
-        Scores a batch of pairs in order (reference, fast kernel or dispatcher); it should
-        flag quenching (``quenched:j``), which the ``quenched`` observable and the
+    evaluator
+        Scores the simulations (reference, fast kernel or the workers); it should flag
+        quenching (``quenched:j``), which the ``quenched`` observable and the
         synchronisation verdict rely on.
     settings
         Offsets around ``p*`` and the synchronisation threshold.
@@ -315,7 +314,7 @@ def confirm_critical_values(
     """
     brackets = [settings.bracket(critical.value) for critical in criticals]
     pairs = [apply(value) for bracket in brackets for value in bracket]
-    evaluations = list(evaluate(pairs)) if pairs else []
+    evaluations = evaluate_pairs(evaluator, pairs) if pairs else []
     if len(evaluations) != len(pairs):
         raise ValueError(f"the evaluator returned {len(evaluations)} results for {len(pairs)} simulations")
     confirmations = []
@@ -335,8 +334,8 @@ def confirm_critical_values(
 def confirm_critical_value(
     critical: CriticalValue,
     apply: Apply,
-    evaluate: Evaluator,
+    evaluator: Evaluator,
     settings: ConfirmationSettings = ConfirmationSettings(),
 ) -> Confirmation:
     """:func:`confirm_critical_values` for a single critical value."""
-    return confirm_critical_values((critical,), apply, evaluate, settings)[0]
+    return confirm_critical_values((critical,), apply, evaluator, settings)[0]

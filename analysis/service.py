@@ -26,13 +26,13 @@ from pathlib import Path
 import numpy as np
 
 from crystalbox import CrystalboxError, ProtocolError
+from crystalbox.evaluator import Evaluator
 from crystalbox.io.bus import Bus, Declaration
 from crystalbox.problem import ConstantFit
 from crystalbox.io.keys import check_worker_id, front_key
 from crystalbox.io.protocol import FrontPublication, FrontReceipt
 from crystalbox.io.runlog import ANALYSIS_LOG_NAME
 
-from .confirmation import Evaluator
 from .log import AnalysisLogWriter
 from .report import FrontReport, analysis_record, write_report
 from .study import LawStudy, Progress, StudySettings, TrajectoryFunction, study_law
@@ -91,7 +91,7 @@ def analyze_publication(
     directory: str | Path,
     *,
     settings: ServiceSettings = ServiceSettings(),
-    evaluate: Evaluator | None = None,
+    evaluator: Evaluator | None = None,
     trajectory: TrajectoryFunction | None = None,
     progress: Progress | None = None,
     log_path: str | Path | None = None,
@@ -106,8 +106,9 @@ def analyze_publication(
         Report directory (``report.md`` and figures).
     settings
         What to compute.
-    evaluate, trajectory
-        Simulation callables (see :mod:`analysis.study`); None skips what needs them.
+    evaluator, trajectory
+        The simulations' evaluator and the trajectory callable (see :mod:`analysis.study`); None skips
+        what needs them.
     progress
         Receives a message per stage.
     log_path
@@ -130,15 +131,15 @@ def analyze_publication(
     studies = []
     for index, law in enumerate(laws):
         say(f"[{index + 1}/{len(laws)}] analysing {publication.laws[index].infix}")
-        studies.append(study_law(problem, law, settings.study, index=index, evaluate=evaluate,
+        studies.append(study_law(problem, law, settings.study, index=index, evaluator=evaluator,
                                  trajectory=trajectory, progress=progress))
     tongue = None
-    if evaluate is not None and problem.network.size == 2 and settings.tongue_detunings and settings.tongue_couplings:
+    if evaluator is not None and problem.network.size == 2 and settings.tongue_detunings and settings.tongue_couplings:
         say("Arnold tongue of the uncontrolled system")
         detuning = abs(problem.network.omega[1] - problem.network.omega[0])
         reach = max(3.0 * detuning, 2.0 * problem.network.c2, 0.02)
         try:
-            tongue = arnold_tongue(problem, evaluate, np.linspace(-reach, reach, settings.tongue_detunings),
+            tongue = arnold_tongue(problem, evaluator, np.linspace(-reach, reach, settings.tongue_detunings),
                                    np.linspace(0.0, max(2.0 * problem.network.c2, reach), settings.tongue_couplings))
         except (CrystalboxError, ValueError) as error:  # the laws' studies are written without it
             say(f"Arnold tongue skipped: {error}")

@@ -42,6 +42,7 @@ import numpy as np
 
 from crystalbox import ConfigError, ControlLaw, CrystalboxError, Problem, to_infix
 from crystalbox.evaluation import UNCONTROLLED
+from crystalbox.evaluator import Evaluator
 from crystalbox.frequency import kuramoto_order_parameter
 from crystalbox.simulation import Trajectory
 
@@ -51,7 +52,6 @@ from .confirmation import (
     Confirmation,
     ConfirmationSettings,
     CriticalValue,
-    Evaluator,
     Observable,
     confirm_critical_values,
 )
@@ -459,7 +459,7 @@ def study_law(
     settings: StudySettings = StudySettings(),
     *,
     index: int = 0,
-    evaluate: Evaluator | None = None,
+    evaluator: Evaluator | None = None,
     trajectory: TrajectoryFunction | None = None,
     progress: Progress | None = None,
 ) -> LawStudy:
@@ -475,8 +475,8 @@ def study_law(
         What to compute, and the continuation engine.
     index
         The law's position on its front (for reports).
-    evaluate
-        Scores (problem, law) pairs for the confirmations; None skips them.
+    evaluator
+        Runs the confirmations' simulations (:class:`crystalbox.evaluator.Evaluator`); None skips them.
     trajectory
         Simulates one law for the Kuramoto traces; None skips them.
     progress
@@ -593,9 +593,9 @@ def study_law(
                                        (parameter, np.linspace(*zoom, settings.grid)), settings.continuation,
                                        engine=settings.engine))
 
-    if evaluate is not None and settings.confirmation is not None and critical:
+    if evaluator is not None and settings.confirmation is not None and critical:
         confirmed = stage(Stage.CONFIRMATION, f"direct simulations around {len(critical)} critical value(s)",
-                          lambda: _confirm(problem, law, critical, evaluate, settings.confirmation))
+                          lambda: _confirm(problem, law, critical, evaluator, settings.confirmation))
         if confirmed.ok:
             critical = confirmed.value
 
@@ -645,7 +645,7 @@ def _set_up(problem: Problem, law: ControlLaw, names: tuple[str, ...]):
         return system, None, coupling, str(error)
 
 
-def _confirm(problem: Problem, law: ControlLaw, critical: Sequence[CriticalPoint], evaluate: Evaluator,
+def _confirm(problem: Problem, law: ControlLaw, critical: Sequence[CriticalPoint], evaluator: Evaluator,
              settings: ConfirmationSettings) -> list[CriticalPoint]:
     """One batch of simulations for all critical values of all parameters."""
     confirmed: list[CriticalPoint] = []
@@ -661,7 +661,7 @@ def _confirm(problem: Problem, law: ControlLaw, critical: Sequence[CriticalPoint
         checks = confirm_critical_values(
             [v for _, v in usable],
             lambda value, name=name: apply_parameter(problem, law, name, value),
-            evaluate,
+            evaluator,
             settings,
         )
         by_point = {id(p): check for (p, _), check in zip(usable, checks)}

@@ -14,18 +14,17 @@ locking for ``|Δω| < c`` at these parameters (the uncontrolled ``|ΔΩ|`` outs
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from crystalbox import ControlLaw, Evaluation, Problem
+from crystalbox import Problem
+from crystalbox.evaluator import Evaluator, evaluate_pairs
 from crystalbox.evaluation import UNCONTROLLED
 
 from .overrides import apply_overrides
 
-#: Evaluates (problem, law) pairs: the fast kernel, the worker pool or the reference.
-PairEvaluator = Callable[[Sequence[tuple[Problem, ControlLaw]]], list[Evaluation]]
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -48,7 +47,7 @@ class ArnoldTongue:
 
 def arnold_tongue(
     problem: Problem,
-    evaluate: PairEvaluator,
+    evaluator: Evaluator,
     detunings: Sequence[float],
     couplings: Sequence[float],
 ) -> ArnoldTongue:
@@ -58,8 +57,8 @@ def arnold_tongue(
     ----------
     problem
         A two-oscillator problem; ω0 stays, ω1 = ω0 + Δω, c2 = c.
-    evaluate
-        Scores a batch of (problem, law) pairs; called once with the whole grid.
+    evaluator
+        Scores the grid's simulations (one batch per grid point's problem).
     detunings, couplings
         Grid values of Δω and c.
 
@@ -80,7 +79,7 @@ def arnold_tongue(
         for c in couplings.tolist()
         for d in detunings.tolist()
     ]
-    evaluations = evaluate(pairs)
+    evaluations = evaluate_pairs(evaluator, pairs)
     spread = np.array(
         [abs(e.omega[1] - e.omega[0]) if e.penalty is None else np.nan for e in evaluations], dtype=float
     )

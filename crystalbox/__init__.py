@@ -5,7 +5,8 @@ The shared kernel of the coordinator, the workers and the analysis service, in t
 - the science core, the modules directly in this package: the problem model
   (``model``, ``topology``, ``problem``), the primitive registry and the control-law codec
   (``primitives``, ``expression``, ``corpus``), the reference simulation and frequency
-  measures (``simulation``, ``frequency``, ``evaluation``), the record codec (``records``)
+  measures (``simulation``, ``frequency``, ``evaluation``), the evaluator protocol
+  (``evaluator``), the record codec (``records``)
   and the configuration (``config``). It needs numpy, scipy, sympy, deap and msgpack, and
   never zenoh, numba, mcap or matplotlib;
 - the transport and log layer, :mod:`crystalbox.io`: the bus, its messages and the
@@ -23,8 +24,9 @@ import importlib
 
 #: Public name -> the core module that defines it.
 _EXPORTS = {
-    "GPSettings": "config", "ProblemConfig": "config", "load_config": "config", "parse_config": "config",
+    "ProblemConfig": "config", "load_config": "config", "parse_config": "config",
     "ConfigError": "errors", "CrystalboxError": "errors", "ExpressionError": "errors", "ProtocolError": "errors",
+    "Evaluator": "evaluator", "evaluate_pairs": "evaluator",
     "Evaluation": "evaluation", "evaluate": "evaluation", "score_trajectory": "evaluation",
     "uncontrolled_amplitudes": "evaluation",
     "ControlLaw": "expression", "TreeLimits": "expression", "decode_law": "expression", "encode_law": "expression",

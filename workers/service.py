@@ -10,12 +10,10 @@ token first, finishes the request in hand, drops the queued ones and closes the 
 Started as ``crystalbox worker --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]``
 (``crystalbox --bus-config FILE worker ...`` for TLS or user/password; the default is the
 file named by ``$CRYSTALBOX_BUS_CONFIG``); a worker waiting for its router logs every 10 s.
-``python -m workers.service`` takes the same options.
 """
 
 from __future__ import annotations
 
-import argparse
 import collections
 import logging
 import os
@@ -23,7 +21,6 @@ import queue
 import secrets
 import signal
 import socket
-import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -38,9 +35,8 @@ from crystalbox.io.bus import (
     BusSettings,
     Incoming,
     bus_settings_from_env,
-    load_bus_settings,
 )
-from crystalbox.errors import CrystalboxError, ProtocolError
+from crystalbox.errors import ProtocolError
 from crystalbox.evaluation import costs_of
 from crystalbox.io.keys import check_worker_id, eval_key, problem_key, worker_token_key
 from crystalbox.io.processes import start_crystalbox, stop_processes
@@ -305,35 +301,3 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
         return max(abs(child.wait()) for child in children)
     finally:
         stop_processes(children, 10.0)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m workers.service", description=__doc__.splitlines()[0])
-    parser.add_argument("--connect", required=True, help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    parser.add_argument("--procs", type=int, default=1, help="worker processes to start (default 1)")
-    parser.add_argument("--namespace", default="", help="key prefix shared with the dispatcher")
-    parser.add_argument("--worker-id", default=None, help="worker id (one process only)")
-    parser.add_argument("--evaluator", choices=sorted(EVALUATORS), default="fast")
-    parser.add_argument("--bus-config", metavar="FILE", default=None,
-                        help=f"bus settings (TLS, user/password; default ${BUS_CONFIG_ENV}; empty: an open bus)")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(process)d %(name)s %(levelname)s %(message)s")
-    try:
-        if args.bus_config is None:
-            settings = bus_settings_from_env()
-        else:
-            settings = load_bus_settings(args.bus_config) if args.bus_config else OPEN_BUS
-    except CrystalboxError as error:
-        parser.error(str(error))
-    if args.worker_id is not None:
-        if args.procs != 1:
-            parser.error("--worker-id needs --procs 1")
-        run_worker(args.connect, namespace=args.namespace, worker_id=args.worker_id, evaluator=args.evaluator,
-                   settings=settings)
-        return 0
-    return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator,
-                       settings=settings)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

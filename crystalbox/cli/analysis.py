@@ -127,36 +127,21 @@ def add_commands(commands) -> None:
     va.set_defaults(handler=validate_command)
 
 
-def _pair_evaluator(connect: str | None, namespace: str):
-    """``evaluate(pairs)`` for the analysis: the compiled kernel here, or the workers at ``connect``.
+@contextlib.contextmanager
+def _evaluator(connect: str | None, namespace: str):
+    """The analysis' :class:`~crystalbox.evaluator.Evaluator`: the compiled kernel here, or the workers at ``connect``."""
+    if connect is None:
+        from workers import LocalEvaluator
 
-    Pairs are grouped by problem (one kernel set-up or one dispatcher per problem) and the
-    results returned in the order given.
-    """
-    from workers.fast import FastEvaluator
-
+        yield LocalEvaluator()
+        return
     from ..io.bus import Bus
-    from ..io.dispatch import Dispatcher
+    from ..io.dispatch import DispatchedEvaluator
 
-    def evaluate_pairs(pairs):
-        groups: dict = {}
-        for i, (problem, _) in enumerate(pairs):
-            groups.setdefault(problem, []).append(i)
-        results: list = [None] * len(pairs)
-        with contextlib.ExitStack() as stack:
-            bus = stack.enter_context(Bus.client(connect)) if connect else None
-            for problem, indices in groups.items():
-                laws = [pairs[i][1] for i in indices]
-                if bus is not None:
-                    # A deadline: with no worker connected the analysis notes the failure instead of waiting.
-                    with Dispatcher(bus, problem, namespace=namespace) as dispatcher:
-                        evaluations = dispatcher.evaluate(laws, timeout=ANALYSIS_DISPATCH_TIMEOUT)
-                else:
-                    evaluations = FastEvaluator(problem).evaluate_many(laws)
-                for i, evaluation in zip(indices, evaluations, strict=True):
-                    results[i] = evaluation
-        return results
-    return evaluate_pairs
+    # A deadline: with no worker connected the analysis records the failed stage instead of waiting.
+    with Bus.client(connect) as bus, DispatchedEvaluator(bus, namespace=namespace,
+                                                         timeout=ANALYSIS_DISPATCH_TIMEOUT) as evaluator:
+        yield evaluator
 
 
 def _trajectory(problem, law):
@@ -191,9 +176,10 @@ def analyze_run_log(run_log: str | Path, *, report: str | Path | None = None, qu
     publication = front_publication(read_run_log(run_log))
     directory = Path(report) if report else run_log.parent / REPORT_DIRECTORY
     warm_up()
-    result = analyze_publication(publication, directory, settings=_service_settings(quick, laws),
-                                 evaluate=_pair_evaluator(connect, namespace), trajectory=_trajectory,
-                                 progress=say, log_path=run_log.parent / ANALYSIS_LOG_NAME)
+    with _evaluator(connect, namespace) as evaluator:
+        result = analyze_publication(publication, directory, settings=_service_settings(quick, laws),
+                                     evaluator=evaluator, trajectory=_trajectory, progress=say,
+                                     log_path=run_log.parent / ANALYSIS_LOG_NAME)
     if as_json:
         print(json.dumps({"report": str(result.report.path), "log": str(result.log),
                           "laws": [analysis_record(s, run_id=result.run_id, source="cli", report=result.report.path)
@@ -241,8 +227,9 @@ def analyze_command(args: argparse.Namespace) -> int:
         problem = apply_overrides(problem, dict(args.overrides))
         warm_up()
         settings = _service_settings(args.quick, args.laws, engine=ENGINES[args.engine]())
-        study = study_law(problem, law, settings.study, evaluate=_pair_evaluator(args.connect, args.namespace),
-                          trajectory=_trajectory, progress=say)
+        with _evaluator(args.connect, args.namespace) as evaluator:
+            study = study_law(problem, law, settings.study, evaluator=evaluator, trajectory=_trajectory,
+                              progress=say)
         report = write_report(args.report, problem, [study], title=f"Analysis of {args.law} on {problem.name}")
         print(json.dumps(analysis_record(study, run_id="", source="cli", report=report.path), indent=1)
               if args.json else f"report written to {report.path}")
@@ -279,9 +266,9 @@ def analysis_service_command(args: argparse.Namespace) -> int:
     def handle(publication) -> None:
         directory = report_directory(publication, Path(args.out))
         try:
-            evaluate = _pair_evaluator(args.connect if args.on_workers else None, args.namespace)
-            analyze_publication(publication, directory, settings=settings, evaluate=evaluate,
-                                trajectory=_trajectory, progress=say)
+            with _evaluator(args.connect if args.on_workers else None, args.namespace) as evaluator:
+                analyze_publication(publication, directory, settings=settings, evaluator=evaluator,
+                                    trajectory=_trajectory, progress=say)
         except Exception as error:  # the service outlives a front it cannot analyse
             logging.getLogger(__name__).exception("front of run %s not analysed", publication.run_id)
             say(f"front of run {publication.run_id} not analysed: {error}")
@@ -301,30 +288,61 @@ def validate_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def start_analysis_service(listen: str, laws: int) -> subprocess.Popen:
-    """The analysis service as a child process, connecting to the run's embedded router."""
+def start_analysis_service(listen: str, laws: int, log: Path) -> subprocess.Popen:
+    """The analysis service as a child process, connecting to the run's embedded router.
+
+    Its output goes to ``log``, not to the terminal: the search's live display and final
+    table own the terminal until the run ends; :func:`finish_analysis` then relays it.
+    """
+    from ..io.processes import start_crystalbox
+
     endpoint = listen.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
-    command = [sys.executable, "-m", "crystalbox.cli", "analysis-service", "--connect", endpoint, "--once",
-               "--laws", str(laws)]
-    return subprocess.Popen(command)
+    return start_crystalbox(["analysis-service", "--connect", endpoint, "--once", "--laws", str(laws)], log=log)
 
 
-def finish_analysis(service: subprocess.Popen, result, laws: int) -> None:
-    """Wait for the service to analyse the published front; if nobody took it, analyse the log here."""
+#: Seconds between two looks at the analysis service's log while it works.
+_RELAY_PERIOD = 0.5
+
+
+def _relay(log: Path, offset: int) -> int:
+    """Copy what ``log`` holds beyond ``offset`` to stderr, whole lines only; the new offset."""
+    try:
+        with open(log, "rb") as source:
+            source.seek(offset)
+            data = source.read()
+    except FileNotFoundError:
+        return offset
+    complete = data[: data.rfind(b"\n") + 1]
+    if complete:
+        sys.stderr.write(complete.decode("utf-8", errors="replace"))
+        sys.stderr.flush()
+    return offset + len(complete)
+
+
+def finish_analysis(service: subprocess.Popen, result, laws: int, log: Path) -> None:
+    """Wait for the service to analyse the published front, relaying its log; if nobody took it, analyse here."""
     from ..errors import CrystalboxError
     from ..io.processes import stop_processes
 
     # Receiver names end in <host>-<pid>-<random>: only our own child's receipt means it has the front.
     if any(f"-{service.pid}-" in receipt.receiver for receipt in result.receipts):
-        say(f"the analysis service is analysing the front ({len(result.front)} laws)")
+        say(f"the analysis service is analysing the front ({len(result.front)} laws; its log: {log})")
+        offset = 0
         try:
-            status = service.wait()
+            while True:
+                try:
+                    status = service.wait(timeout=_RELAY_PERIOD)
+                except subprocess.TimeoutExpired:
+                    status = None
+                offset = _relay(log, offset)
+                if status is not None:
+                    break
         except KeyboardInterrupt:
             stop_processes([service], 10.0)
             raise
         if status != 0:
-            raise CrystalboxError(f"the analysis service ended with exit status {status}")
+            raise CrystalboxError(f"the analysis service ended with exit status {status} (its log: {log})")
         return
     stop_processes([service], 10.0)
-    say("the analysis service did not take the front in time: analysing the run log here")
+    say(f"the analysis service did not take the front in time (its log: {log}): analysing the run log here")
     analyze_run_log(result.run_log, laws=laws)

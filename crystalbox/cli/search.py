@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
-from .common import add_measure_argument, add_namespace_argument, say
+from .common import add_measure_argument, add_namespace_argument
 
 
 def add_commands(commands) -> None:
@@ -197,12 +197,13 @@ def run_command(args: argparse.Namespace) -> int:
     if args.no_workers:  # show remote workers joining and leaving while the run waits for them
         logging.getLogger("crystalbox.io.dispatch").setLevel(logging.INFO)
     service = None
+    service_log = Path(out) / "logs" / "analysis-service.log"
     if args.analyze:
         if settings.in_process:
             from ..errors import ConfigError
 
             raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
-        service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws)
+        service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws, service_log)
     searched = settings.applied(config)
     display = ProgressDisplay(searched.gp.generations, [kind.value for kind in searched.problem.objectives.costs])
     try:
@@ -221,7 +222,7 @@ def run_command(args: argparse.Namespace) -> int:
         flush=True,
     )
     if service is not None:
-        finish_analysis(service, result, args.analysis_laws)
+        finish_analysis(service, result, args.analysis_laws, service_log)
     return 0
 
 

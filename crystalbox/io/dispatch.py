@@ -27,12 +27,9 @@ How it works (one thread sends; Zenoh callbacks only record into a queue):
   to ``/worker``). Liveliness changes are stamped when Zenoh reports them and handed over
   on the dispatching thread, so a callback may write to a log that thread owns.
 
-Front publication (:func:`serve_fronts` here, ``coordinator.publication.publish_front``
-there): the coordinator (and ``crystalbox replay --publish``) pushes a :class:`~crystalbox.io.protocol.FrontPublication`
-to ``crystalbox/front`` as a query payload; every service serving that key (the analysis
-service) decodes it and answers with a :class:`~crystalbox.io.protocol.FrontReceipt`, so the
-publisher learns who took it. A query, not a put: the bus has no publish/subscribe, and a
-receipt tells the publisher that nobody was listening instead of leaving it to guess.
+Fronts travel the same bus but are the services' business: the coordinator publishes
+(``coordinator.publication.publish_front``) and the analysis service serves
+(``analysis.service.serve_fronts``), both with the messages of :mod:`crystalbox.io.protocol`.
 """
 
 from __future__ import annotations
@@ -52,15 +49,13 @@ from .bus import Bus, Cancel, Declaration
 from ..errors import CrystalboxError, ProtocolError
 from ..evaluation import Evaluation
 from ..expression import ControlLaw
-from .keys import check_worker_id, eval_key, front_key, problem_key, worker_from_token_key, workers_selector
+from .keys import eval_key, problem_key, worker_from_token_key, workers_selector
 from ..problem import Problem
 from .protocol import (
     Candidate,
     ErrorReply,
     EvaluationRequest,
     EvaluationResult,
-    FrontPublication,
-    FrontReceipt,
     ProblemAnnouncement,
     decode_message,
     problem_hash,
@@ -522,7 +517,9 @@ class DispatchedEvaluator:
     """The :class:`~crystalbox.evaluator.Evaluator` of a bus: laws go to whichever workers are connected.
 
     One :class:`Dispatcher` per problem, opened on the problem's first batch and kept
-    (its problem stays served, its watcher keeps the workers known) until :meth:`close`::
+    (its problem stays served, its watcher keeps the workers known) until :meth:`close`,
+    or until ``open_problems`` others have been used since (the analysis sweeps hundreds
+    of variants of a problem; each open dispatcher holds bus declarations)::
 
         with Bus.client(endpoint) as bus, DispatchedEvaluator(bus, timeout=600.0) as evaluator:
             evaluations = evaluator.evaluate(problem, laws)
@@ -540,20 +537,26 @@ class DispatchedEvaluator:
         with no worker the dispatcher then waits, warning every ``settings.idle_warning`` s).
     on_send, on_event
         Handed to each dispatcher (see :class:`Dispatcher`).
+    open_problems
+        How many problems' dispatchers stay open; the least recently used one is closed
+        beyond that.
     """
 
     def __init__(self, bus: Bus, *, namespace: str = "", settings: DispatchSettings = DispatchSettings(),
                  timeout: float | None = None, on_send: Callable[[str, int], None] | None = None,
-                 on_event: Callable[[WorkerEvent], None] | None = None) -> None:
+                 on_event: Callable[[WorkerEvent], None] | None = None, open_problems: int = 4) -> None:
         if timeout is not None and not timeout > 0:
             raise ValueError(f"timeout must be > 0 s or None, got {timeout}")
+        if open_problems < 1:
+            raise ValueError(f"open_problems must be >= 1, got {open_problems}")
+        self._open_problems = open_problems
         self._bus = bus
         self._namespace = namespace
         self._settings = settings
         self._timeout = timeout
         self._on_send = on_send
         self._on_event = on_event
-        self._dispatchers: dict[str, Dispatcher] = {}
+        self._dispatchers: collections.OrderedDict[str, Dispatcher] = collections.OrderedDict()
 
     def __enter__(self) -> DispatchedEvaluator:
         return self
@@ -564,11 +567,16 @@ class DispatchedEvaluator:
     def dispatcher(self, problem: Problem) -> Dispatcher:
         """The dispatcher of ``problem`` (opened now if it is not yet): to wait for workers, say."""
         key = problem_hash(problem)
-        if key not in self._dispatchers:
-            self._dispatchers[key] = Dispatcher(self._bus, problem, namespace=self._namespace,
-                                                settings=self._settings, on_send=self._on_send,
-                                                on_event=self._on_event)
-        return self._dispatchers[key]
+        if key in self._dispatchers:
+            self._dispatchers.move_to_end(key)
+            return self._dispatchers[key]
+        while len(self._dispatchers) >= self._open_problems:
+            _, oldest = self._dispatchers.popitem(last=False)
+            oldest.close()
+        dispatcher = self._dispatchers[key] = Dispatcher(self._bus, problem, namespace=self._namespace,
+                                                         settings=self._settings, on_send=self._on_send,
+                                                         on_event=self._on_event)
+        return dispatcher
 
     def evaluate(self, problem: Problem, laws: Sequence[ControlLaw], *,
                  timeout: float | None = None) -> list[Evaluation]:
@@ -583,32 +591,6 @@ class DispatchedEvaluator:
 
     def close(self) -> None:
         """Close every dispatcher (withdraw the problems, cancel what is in flight)."""
-        dispatchers, self._dispatchers = self._dispatchers, {}
+        dispatchers, self._dispatchers = self._dispatchers, collections.OrderedDict()
         for dispatcher in dispatchers.values():
             dispatcher.close()
-
-
-# ------------------------------------------------------------------------------ fronts
-
-
-def serve_fronts(bus: Bus, on_front: Callable[[FrontPublication], None], *, receiver: str,
-                 namespace: str = "") -> Declaration:
-    """Receive published fronts: ``on_front(publication)`` for each valid one, then a receipt.
-
-    ``on_front`` runs on Zenoh's thread: hand the publication over (a queue) and return.
-    Payloads that are not a valid :class:`FrontPublication` are logged and not answered.
-    """
-    check_worker_id(receiver)
-
-    def respond(payload: bytes | None) -> bytes | None:
-        if payload is None:
-            return None
-        try:
-            publication = FrontPublication.from_bytes(payload)
-        except ProtocolError as error:
-            logger.warning("ignoring an invalid front publication: %s", error)
-            return None
-        on_front(publication)
-        return FrontReceipt(run_id=publication.run_id, receiver=receiver, laws=len(publication.laws)).to_bytes()
-
-    return bus.serve(front_key(namespace), respond)

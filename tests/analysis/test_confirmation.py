@@ -41,19 +41,19 @@ def _short(problem, t_end):
 
 
 class ReferenceEvaluator:
-    """The reference evaluator over a batch, remembering results (problems are hashable)."""
+    """An Evaluator on the reference simulation, remembering results (problems are hashable)."""
 
     def __init__(self, *, flag_quenching: bool = True) -> None:
         self.flag_quenching = flag_quenching
         self.results: dict = {}
         self.batches: list[int] = []
 
-    def __call__(self, pairs):
-        self.batches.append(len(pairs))
-        for pair in pairs:
-            if pair not in self.results:
-                self.results[pair] = evaluate(*pair, flag_quenching=self.flag_quenching)
-        return [self.results[pair] for pair in pairs]
+    def evaluate(self, problem, laws, *, timeout=None):
+        self.batches.append(len(laws))
+        for law in laws:
+            if (problem, law) not in self.results:
+                self.results[problem, law] = evaluate(problem, law, flag_quenching=self.flag_quenching)
+        return [self.results[problem, law] for law in laws]
 
 
 @pytest.fixture(scope="module")
@@ -71,7 +71,7 @@ def test_quenching_at_k_equal_alpha_is_confirmed(quench_case):
         meaning="oscillator 0 is quenched",
     )
     result = confirm_critical_value(critical, apply, evaluator)
-    assert evaluator.batches == [2]  # both sides in one batch
+    assert evaluator.batches == [1, 1]  # one batch per side: the two sides are two problems
     assert (result.below.parameter_value, result.above.parameter_value) == pytest.approx((0.09, 0.11))
     assert result.below.verdict is not Verdict.QUENCHED and result.below.holds is False
     assert "quenched:0" in result.above.flags and result.above.verdict is Verdict.QUENCHED

@@ -26,9 +26,11 @@ from workers.fast import FastEvaluator
 from .conftest import law
 
 
-def fast_pairs(pairs: Sequence[tuple[Problem, ControlLaw]]) -> list[Evaluation]:
-    cache: dict[Problem, FastEvaluator] = {}
-    return [cache.setdefault(p, FastEvaluator(p)).evaluate(l) for p, l in pairs]
+class FastPairs:
+    """An Evaluator on the compiled kernel, one set-up per problem."""
+
+    def evaluate(self, problem, laws, *, timeout=None):
+        return FastEvaluator(problem).evaluate_many(list(laws))
 
 
 def synchronised_by_search(problem: Problem, formula: str, k: float) -> bool:
@@ -67,7 +69,7 @@ def test_critical_values_of_the_paper_law_agree_with_independent_searches(desync
 def test_study_confirms_the_fold_by_simulation_and_writes_the_report(desync_problem, tmp_path):
     settings = StudySettings(family_couplings=(0.0, 1.0), family_fractions=(0.5, 1.0), grid=5,
                              two_parameter=True, floquet=None)
-    study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, evaluate=fast_pairs,
+    study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, evaluator=FastPairs(),
                       trajectory=lambda p, l: FastEvaluator(p, flag_quenching=False).trajectory(l))
     assert not study.notes, study.notes
     fold = next(c for c in study.critical if c.parameter == "k" and c.locked_below)

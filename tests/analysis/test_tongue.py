@@ -14,15 +14,18 @@ from crystalbox import ControlLaw, Evaluation, Problem
 from workers.fast import FastEvaluator
 
 
-def fast_pairs(pairs: Sequence[tuple[Problem, ControlLaw]]) -> list[Evaluation]:
-    return [FastEvaluator(problem, flag_quenching=False).evaluate(law) for problem, law in pairs]
+class FastUnflagged:
+    """An Evaluator on the compiled kernel that does not flag quenching (the tongue is uncontrolled)."""
+
+    def evaluate(self, problem, laws, *, timeout=None):
+        return FastEvaluator(problem, flag_quenching=False).evaluate_many(list(laws))
 
 
 def test_tongue_matches_adler_outside_a_margin(sync_problem, tmp_path):
     problem = sync_problem
     detunings = np.array([-0.06, -0.035, -0.01, 0.0, 0.01, 0.035, 0.06])
     couplings = np.array([0.005, 0.022, 0.045])
-    tongue = arnold_tongue(problem, fast_pairs, detunings, couplings)
+    tongue = arnold_tongue(problem, FastUnflagged(), detunings, couplings)
     assert tongue.frequency_difference.shape == (3, 7)
     checked = 0
     for i, c in enumerate(couplings):
@@ -47,4 +50,4 @@ def test_tongue_matches_adler_outside_a_margin(sync_problem, tmp_path):
 def test_tongue_rejects_an_empty_grid(sync_problem):
     problem = sync_problem
     with pytest.raises(ValueError, match="empty"):
-        arnold_tongue(problem, fast_pairs, [], [0.01])
+        arnold_tongue(problem, FastUnflagged(), [], [0.01])

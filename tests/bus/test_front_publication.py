@@ -32,7 +32,7 @@ WORKER_START_TIMEOUT = 60.0
 _RECEIVER = """
 import json, queue, sys
 from crystalbox.io.bus import Bus
-from crystalbox.io.dispatch import serve_fronts
+from analysis.service import serve_fronts
 from crystalbox.expression import to_infix
 
 connect, name = sys.argv[1], sys.argv[2]

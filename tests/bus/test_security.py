@@ -1,7 +1,7 @@
 """Bus security on loopback: user/password, mutual TLS and access control keep strangers out.
 
 Real router sessions (in this process, as in ``crystalbox run``) and real worker processes
-(``python -m workers.service --evaluator noop``) on 127.0.0.1. Every refusal is paired
+(``crystalbox worker --evaluator noop``) on 127.0.0.1. Every refusal is paired
 with a positive control: the same command with the right credentials does join, so a
 refusal cannot pass because nothing works at all.
 """
@@ -32,6 +32,7 @@ from crystalbox.io.bus import (
 from crystalbox.corpus import random_laws
 from crystalbox.io.dispatch import Dispatcher
 from crystalbox.io.keys import eval_key, workers_selector
+from crystalbox.io.processes import start_crystalbox, stop_processes
 from crystalbox.io.protocol import Candidate, EvaluationRequest, EvaluationResult, decode_message, problem_hash
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -77,35 +78,26 @@ def users_file(tmp_path: Path) -> Path:
 
 
 class Workers:
-    """``python -m workers.service`` processes with a given settings file; all stopped at teardown."""
+    """``crystalbox worker`` processes with a given settings file; all stopped at teardown."""
 
     def __init__(self, endpoint: str, log_dir: Path) -> None:
         self.endpoint = endpoint
         self.log_dir = log_dir
-        self.started: list[tuple[subprocess.Popen, object]] = []
+        self.started: list[subprocess.Popen] = []
 
     def start(self, worker_id: str, settings_file: Path | None) -> subprocess.Popen:
-        log = open(self.log_dir / f"{worker_id}.log", "wb")
-        command = [sys.executable, "-m", "workers.service", "--connect", self.endpoint, "--worker-id", worker_id,
-                   "--evaluator", "noop", "--bus-config", "" if settings_file is None else str(settings_file)]
-        process = subprocess.Popen(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        self.started.append((process, log))
+        process = start_crystalbox(
+            ["--bus-config", "" if settings_file is None else str(settings_file), "worker", "--connect",
+             self.endpoint, "--worker-id", worker_id, "--evaluator", "noop"],
+            log=self.log_dir / f"{worker_id}.log")
+        self.started.append(process)
         return process
 
     def log(self, worker_id: str) -> str:
         return (self.log_dir / f"{worker_id}.log").read_text(errors="replace")
 
     def stop(self) -> None:
-        for process, _log in self.started:
-            if process.poll() is None:
-                process.terminate()
-        for process, log in self.started:
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=10)
-            log.close()
+        stop_processes(self.started, 10.0)
 
 
 @pytest.fixture

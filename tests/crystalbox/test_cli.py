@@ -45,7 +45,8 @@ def test_json_output_has_the_documented_keys(short_sync):
     assert cos_law["costs"] == [0.0, 2.0]
     assert "quenched:0" in neg_law["flags"]
     assert blow_up["penalty"] in {"non_finite", "state_bound", "max_steps", "step_collapse"}
-    assert blow_up["omega"] == [None, None] and blow_up["costs"] == [1000.0, 4.0]
+    # Non-finite numbers as the one JSON convention (crystalbox.records): lossless strings.
+    assert blow_up["omega"] == ["nan", "nan"] and blow_up["costs"] == [1000.0, 4.0]
 
 
 def test_both_evaluators_print_the_same_record(short_sync):
