@@ -314,9 +314,7 @@ def confirm_critical_values(
     """
     brackets = [settings.bracket(critical.value) for critical in criticals]
     pairs = [apply(value) for bracket in brackets for value in bracket]
-    evaluations = evaluate_pairs(evaluator, pairs) if pairs else []
-    if len(evaluations) != len(pairs):
-        raise ValueError(f"the evaluator returned {len(evaluations)} results for {len(pairs)} simulations")
+    evaluations = evaluate_pairs(evaluator, pairs)
     confirmations = []
     for i, (critical, (low, high)) in enumerate(zip(criticals, brackets, strict=True)):
         below = _side(low, evaluations[2 * i], critical, settings)

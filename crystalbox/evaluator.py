@@ -69,6 +69,11 @@ def evaluate_pairs(evaluator: Evaluator, pairs: Sequence[tuple[Problem, ControlL
 
     The analysis asks for laws of many variants of a problem at once (a parameter sweep);
     grouping keeps one kernel set-up or one dispatcher per problem.
+
+    Raises
+    ------
+    ValueError
+        If the evaluator returns another number of evaluations than it was given laws.
     """
     groups: dict[Problem, list[int]] = {}
     for index, (problem, _law) in enumerate(pairs):
@@ -76,6 +81,8 @@ def evaluate_pairs(evaluator: Evaluator, pairs: Sequence[tuple[Problem, ControlL
     results: list[Evaluation | None] = [None] * len(pairs)
     for problem, indices in groups.items():
         evaluations = evaluator.evaluate(problem, [pairs[i][1] for i in indices], timeout=timeout)
+        if len(evaluations) != len(indices):
+            raise ValueError(f"the evaluator returned {len(evaluations)} results for {len(indices)} laws")
         for index, evaluation in zip(indices, evaluations, strict=True):
             results[index] = evaluation
     return results  # type: ignore[return-value]

@@ -71,7 +71,7 @@ def test_quenching_at_k_equal_alpha_is_confirmed(quench_case):
         meaning="oscillator 0 is quenched",
     )
     result = confirm_critical_value(critical, apply, evaluator)
-    assert evaluator.batches == [1, 1]  # one batch per side: the two sides are two problems
+    assert evaluator.batches == [2]  # both sides in one batch: k is the law's constant, one problem
     assert (result.below.parameter_value, result.above.parameter_value) == pytest.approx((0.09, 0.11))
     assert result.below.verdict is not Verdict.QUENCHED and result.below.holds is False
     assert "quenched:0" in result.above.flags and result.above.verdict is Verdict.QUENCHED
@@ -135,10 +135,20 @@ def test_verdicts_of_single_evaluations():
     assert verdict(nofreq, 1e-3) is Verdict.QUENCHED
 
 
+class Returning:
+    """An Evaluator that returns fixed evaluations, whatever it is asked."""
+
+    def __init__(self, evaluations):
+        self.evaluations = evaluations
+
+    def evaluate(self, problem, laws, *, timeout=None):
+        return self.evaluations(len(laws))
+
+
 def test_failed_simulation_is_reported_not_confirmed():
     critical = CriticalValue(parameter="k", value=1.0, observable=Observable.SYNCHRONISED, holds_below=True)
     failed = _evaluation((math.nan, math.nan), penalty="state_bound")
-    result = confirm_critical_value(critical, lambda k: (None, None), lambda pairs: [failed] * len(pairs))
+    result = confirm_critical_value(critical, lambda k: (None, None), Returning(lambda n: [failed] * n))
     assert result.below.holds is None and not result.confirmed
     assert "could not be checked" in result.sentence
 
@@ -150,4 +160,4 @@ def test_settings_and_evaluator_errors_name_the_problem():
         ConfirmationSettings(relative_offset=1.5)
     critical = CriticalValue(parameter="k", value=1.0, observable=Observable.SYNCHRONISED, holds_below=True)
     with pytest.raises(ValueError, match="returned 1 results for 2"):
-        confirm_critical_value(critical, lambda k: (None, None), lambda pairs: [_evaluation((1.0, 1.0))])
+        confirm_critical_value(critical, lambda k: (None, None), Returning(lambda n: [_evaluation((1.0, 1.0))]))

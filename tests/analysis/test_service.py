@@ -15,15 +15,14 @@ import matplotlib.image
 import pytest
 
 from analysis.service import serve_fronts
-from coordinator import read_run_log, run
+from coordinator import RunSettings, load_search_config, read_run_log, run
 from coordinator.publication import publish_front
 from coordinator.replay import front_publication
-from crystalbox import load_config
 from crystalbox.io.bus import Bus, free_tcp_endpoint
 from crystalbox.cli import main
 from crystalbox.io.runlog import LogKind, read_log
 from workers.fast import fast_trajectory
-from workers.service import fast_evaluator
+from workers import LocalEvaluator
 
 ROOT = Path(__file__).resolve().parents[2]
 READY_TIMEOUT = 60.0
@@ -33,9 +32,9 @@ ANALYSIS_TIMEOUT = 240.0
 @pytest.fixture(scope="module")
 def finished_run(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run")
-    config = load_config(ROOT / "examples" / "desync.toml")
-    run(config, out_dir=out, workers=0, population=12, generations=1, seed=7, local_evaluator=fast_evaluator,
-        trajectory_function=fast_trajectory)
+    config = load_search_config(ROOT / "examples" / "desync.toml")
+    run(config, RunSettings(out_dir=out, workers=0, population=12, generations=1, seed=7),
+        evaluator=LocalEvaluator(), trajectory=fast_trajectory)
     return out
 
 
