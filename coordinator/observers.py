@@ -17,6 +17,8 @@ say); the log is finished in the run's ``finally`` either way.
 
 from __future__ import annotations
 
+import dataclasses
+
 import concurrent.futures
 import logging
 import os
@@ -106,6 +108,7 @@ class Progress:
     best_first_cost: float | None  # None until the first generation is told
     cache_hits: int  # of this generation so far
     best_costs: tuple[float, ...] | None = None  # each cost's minimum over the population; None likewise
+    told: bool = False  # the generation's last report: it is told, the best costs include it
 
 
 class SearchObserver:
@@ -172,6 +175,7 @@ class ProgressObserver(SearchObserver):
         self._asked: GenerationAsked | None = None
         self._best: float | None = None
         self._best_costs: tuple[float, ...] | None = None
+        self._last: Progress | None = None
 
     def generation_asked(self, asked: GenerationAsked) -> None:
         self._asked = asked
@@ -180,10 +184,11 @@ class ProgressObserver(SearchObserver):
         asked = self._asked
         assert asked is not None and asked.generation == done.generation, "evaluations before their generation"
         elapsed = max(time.perf_counter() - asked.started, 1e-9)
-        self._report(Progress(generation=done.generation, done=asked.cache_hits + done.done, total=len(asked.laws),
+        self._last = Progress(generation=done.generation, done=asked.cache_hits + done.done, total=len(asked.laws),
                               per_second=done.done / elapsed, workers_alive=done.workers_alive,
                               best_first_cost=self._best, cache_hits=asked.cache_hits,
-                              best_costs=self._best_costs))
+                              best_costs=self._best_costs)
+        self._report(self._last)
 
     def generation_told(self, told: GenerationTold) -> None:
         self._best = told.record.best_first_cost
@@ -191,6 +196,13 @@ class ProgressObserver(SearchObserver):
         if population:
             self._best_costs = tuple(min(member.costs[j] for member in population)
                                      for j in range(len(population[0].costs)))
+        asked, last = self._asked, self._last
+        if asked is None or asked.generation != told.record.generation:
+            return
+        if last is None or last.generation != asked.generation:  # every law was a cache hit
+            last = Progress(generation=asked.generation, done=len(asked.laws), total=len(asked.laws), per_second=0.0,
+                            workers_alive=0, best_first_cost=None, cache_hits=asked.cache_hits)
+        self._report(dataclasses.replace(last, best_first_cost=self._best, best_costs=self._best_costs, told=True))
 
 
 class RunLogObserver(SearchObserver):

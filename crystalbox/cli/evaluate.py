@@ -32,21 +32,19 @@ def add_commands(commands) -> None:
     ev.set_defaults(handler=evaluate_command)
 
 
-#: The keys of an evaluation that ``--json`` prints (a documented contract), encoded by its one codec.
-JSON_FIELDS = ("omega", "amplitude", "costs", "flags", "penalty")
-
-
 def evaluation_record(formula: str, evaluation, elapsed_ms: float) -> dict:
     """The JSON object ``crystalbox evaluate --json`` prints for one law.
 
-    The evaluation's values are :func:`crystalbox.records.codec`'s record of it (non-finite
-    numbers as ``"nan"``, ``"inf"``, ``"-inf"``), cut to the documented keys.
+    The law as typed, its length and the time it took, around every field of the
+    evaluation's one record (:func:`crystalbox.records.codec`; non-finite numbers as
+    ``"nan"``, ``"inf"``, ``"-inf"``): the documented keys ``omega``, ``amplitude``,
+    ``costs``, ``flags``, ``penalty``, then ``penalty_message``, ``steps``, ``rhs_calls``
+    and the fitted ``constants``, and whatever field ``Evaluation`` gains next.
     """
     from ..evaluation import Evaluation
     from ..records import codec
 
-    fields = codec(Evaluation).to_record(evaluation)
-    return {"law": formula, "length": evaluation.law.length, **{key: fields[key] for key in JSON_FIELDS},
+    return {"law": formula, "length": evaluation.law.length, **codec(Evaluation).to_record(evaluation),
             "elapsed_ms": elapsed_ms}
 
 

@@ -64,7 +64,7 @@ class ProgressDisplay:
     the run, the workers alive, the best costs and the cache hits. Log records are printed
     above it (the root logger's stream handlers write through rich while it is live), so
     they never tear the display. When stderr is not a terminal (a pipe, CI, ``make demo``
-    into a file), one plain line per generation, as its evaluations complete.
+    into a file), one plain line per generation, once it is told (with its best costs).
 
     Parameters
     ----------
@@ -113,7 +113,7 @@ class ProgressDisplay:
             self._finished.setdefault(report.generation, time.perf_counter())
         if self._live is not None:
             self._live.update(self._render(report))
-        elif report.done == report.total:
+        elif report.told:
             print(self.line(report), file=self.stream, flush=True)
 
     def eta(self, report) -> tuple[float | None, float | None]:

@@ -306,6 +306,23 @@ def _rebuild(obj: object, hint: object, path: str, depth: int) -> object:
 # ------------------------------------------------------------------------------ messages
 
 
+
+def _laws_from_wire(trees: Sequence[tuple[str, object]], problem: Problem) -> list[ControlLaw]:
+    """``(label, wire tree)`` pairs as laws, each validated against the problem's primitives and tree limits.
+
+    Raises
+    ------
+    ProtocolError
+        Naming the first invalid tree by its label.
+    """
+    laws = []
+    for label, tree in trees:
+        try:
+            laws.append(law_from_wire(tree, problem.primitives, problem.limits))
+        except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
+            raise ProtocolError(f"{label}: {error}"[:300]) from None
+    return laws
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ProblemAnnouncement(Message):
     """A problem and its content hash, served at ``crystalbox/problem/<hash>``."""
@@ -385,13 +402,8 @@ class EvaluationRequest(Message):
         ProtocolError
             Naming the first invalid candidate.
         """
-        laws = []
-        for i, candidate in enumerate(self.candidates):
-            try:
-                laws.append(law_from_wire(candidate.law, problem.primitives, problem.limits))
-            except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
-                raise ProtocolError(f"candidate {i} (task {candidate.task_id}): {error}"[:300]) from None
-        return laws
+        return _laws_from_wire([(f"candidate {i} (task {c.task_id})", c.law) for i, c in enumerate(self.candidates)],
+                               problem)
 
 
 _EVALUATION = codec(Evaluation)
@@ -571,13 +583,7 @@ class FrontPublication(Message):
         ProtocolError
             Naming the first invalid law.
         """
-        laws = []
-        for i, item in enumerate(self.laws):
-            try:
-                laws.append(law_from_wire(item.tree, self.problem.primitives, self.problem.limits))
-            except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
-                raise ProtocolError(f"front law {i}: {error}"[:300]) from None
-        return laws
+        return _laws_from_wire([(f"front law {i}", item.tree) for i, item in enumerate(self.laws)], self.problem)
 
     def _body(self) -> dict:
         return {"run_id": self.run_id, "problem_hash": self.problem_hash, "problem": problem_to_wire(self.problem),

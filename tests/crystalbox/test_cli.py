@@ -37,7 +37,9 @@ def test_json_output_has_the_documented_keys(short_sync):
     records = json.loads(result.stdout)
     assert [r["law"] for r in records] == laws
     for record in records:
-        assert set(record) == {"law", "length", "omega", "amplitude", "costs", "flags", "penalty", "elapsed_ms"}
+        documented = {"law", "length", "omega", "amplitude", "costs", "flags", "penalty", "elapsed_ms"}
+        # Every field of the evaluation's one record, so that a new field shows without another edit.
+        assert set(record) == documented | {"penalty_message", "steps", "rhs_calls", "constants"}
         assert isinstance(record["elapsed_ms"], float) and record["elapsed_ms"] > 0
     uncontrolled, cos_law, neg_law, blow_up = records
     assert uncontrolled["length"] == 1 and uncontrolled["penalty"] is None and uncontrolled["flags"] == []
@@ -192,3 +194,62 @@ def test_run_writes_a_front_and_a_log_that_replay_reads(short_sync, tmp_path):
     assert "final front" in text.stdout
     missing = run("replay", str(tmp_path / "nothing.mcap"))
     assert missing.returncode == 2 and missing.stderr.startswith("crystalbox: error:")
+
+
+def test_a_law_that_begins_with_a_minus_is_taken_as_the_value_of_law():
+    # The form users type: --law "-k*xdot0" (argparse alone reads it as an option: "expected one argument").
+    spaced = run("analyze", "--law", "-k*xdot0", "--problem", "examples/desync.toml", "--const", "k=0.05", "--json")
+    joined = run("analyze", "--law=-k*xdot0", "--problem", "examples/desync.toml", "--const", "k=0.05", "--json")
+    assert spaced.returncode == 0, spaced.stderr
+    assert json.loads(spaced.stdout) == json.loads(joined.stdout)
+    # A missing value is still argparse's own error, not a law called "--problem".
+    missing = run("analyze", "--law", "--problem", "examples/desync.toml")
+    assert missing.returncode == 2 and "expected one argument" in missing.stderr
+
+
+def test_law_option_values_joins_only_a_law_or_range_that_begins_with_a_minus():
+    from crystalbox.cli.common import law_option_values
+
+    assert law_option_values(["analyze", "--law", "-k*xdot0", "--range", "-1:1", "--set", "c=-1"]) == [
+        "analyze", "--law=-k*xdot0", "--range=-1:1", "--set", "c=-1"]
+    assert law_option_values(["analyze", "--law", "--problem", "p.toml"]) == ["analyze", "--law", "--problem", "p.toml"]
+    assert law_option_values(["evaluate", "p.toml", "--", "--law", "-x"]) == ["evaluate", "p.toml", "--", "--law", "-x"]
+    assert law_option_values(["analyze", "--law"]) == ["analyze", "--law"]
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    # `crystalbox replay RUN.mcap | head`: the reader closes the pipe before the replay is printed.
+    process = subprocess.Popen([str(CRYSTALBOX), "replay", str(ROOT / "tests" / "data" / "run-v1.mcap")],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    process.stdout.close()  # before the child (still importing) writes a byte
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 0, stderr
+    assert stderr == b""
+
+
+def test_version_and_help_load_no_service():
+    version = run("--version")
+    assert version.returncode == 0 and re.fullmatch(r"crystalbox \S+\n", version.stdout)
+    assert run("--help").returncode == 0
+
+
+@pytest.mark.slow
+def test_run_analyze_prints_the_analysis_after_the_search_table(tmp_path):
+    # make demo's job, shortened: the service's progress must not tear the search's final table.
+    from crystalbox.io.bus import free_tcp_endpoint
+
+    out = tmp_path / "run"
+    result = subprocess.run(
+        [str(CRYSTALBOX), "run", "examples/sync.toml", "--population", "8", "--generations", "1", "--seed", "3",
+         "--workers", "1", "--listen", free_tcp_endpoint(), "--out", str(out), "--analyze", "--analysis-laws", "1"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600, cwd=ROOT)
+    assert result.returncode == 0, result.stdout
+    lines = result.stdout.splitlines()
+    summary = next(i for i, line in enumerate(lines) if "front written to" in line)
+    table = lines.index(next(line for line in lines if line.startswith("Γ1")))
+    assert table < summary
+    service = (out / "logs" / "analysis-service.log").read_text(encoding="utf-8").splitlines()
+    relayed = [i for i, line in enumerate(lines) if line in service and re.match(r"\[\d\d:\d\d:\d\d\] ", line)]
+    assert relayed and min(relayed) > summary  # every line of the service comes after the table and summary
+    assert "report written to" in service[-1] or any("report written to" in line for line in service)
+    assert (out / "analysis" / "report.md").is_file() and (out / "analysis.mcap").is_file()
