@@ -325,7 +325,7 @@ class FastEvaluator:
 
 
 def fast_trajectory(problem: Problem) -> Callable[[ControlLaw], Trajectory]:
-    """``law -> Trajectory`` with the compiled kernel (for ``coordinator.run(trajectory_function=...)``).
+    """``law -> Trajectory`` with the compiled kernel (for ``coordinator.run(trajectory=...)``).
 
     Loads the kernel (from numba's cache) before it returns, so that a caller preparing it
     in the background pays for that there. The function returned is thread-safe (the
