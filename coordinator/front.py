@@ -8,28 +8,28 @@ from collections.abc import Sequence
 
 import sympy
 
-from crystalbox import law_to_wire, simplified, to_infix
-from crystalbox.records import json_number
+from crystalbox.expression import simplified, to_infix
+from crystalbox.front import FrontMember
+from crystalbox.records import codec
 
 from .evolution import Scored
 
 
-def front_records(front: Sequence[Scored]) -> list[dict]:
-    """One plain-data record per member: law (infix), tree (wire form), length, constants, costs, flags.
+FRONT_MEMBER = codec(FrontMember)
 
-    Costs follow :mod:`crystalbox.records` (a non-finite one as ``"nan"``, ``"inf"``, ``"-inf"``).
+
+def front_member(member: Scored) -> FrontMember:
+    """The record of a front's member: its law, costs and flags (the evaluation's and the penalty)."""
+    return FrontMember.of(member.law, member.costs, member.flags)
+
+
+def front_records(front: Sequence[Scored]) -> list[dict]:
+    """One plain-data record per member, :class:`~crystalbox.front.FrontMember`'s JSON form.
+
+    Keys: law (infix), tree (wire form), length, constants, costs, flags; costs follow
+    :mod:`crystalbox.records` (a non-finite one as ``"nan"``, ``"inf"``, ``"-inf"``).
     """
-    return [
-        {
-            "law": to_infix(member.law),
-            "tree": law_to_wire(member.law),
-            "length": member.law.length,
-            "constants": dict(member.law.constants),
-            "costs": [json_number(cost) for cost in member.costs],
-            "flags": list(member.flags),
-        }
-        for member in front
-    ]
+    return [FRONT_MEMBER.to_record(front_member(member)) for member in front]
 
 
 def front_json(front: Sequence[Scored]) -> str:

@@ -27,6 +27,7 @@ from typing import Any
 
 from crystalbox import ControlLaw, Evaluation, Problem, law_from_wire
 from crystalbox.errors import CrystalboxError
+from crystalbox.front import FrontMember
 from crystalbox.io.bus import Bus
 from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, problem_from_wire, problem_hash
 from crystalbox.io.runlog import LoggedMessage, LogKind, RunLogError, analysis_log_path, read_log
@@ -34,7 +35,8 @@ from crystalbox.records import number_from_json
 
 from .evolution import EvolutionSnapshot, check_random_state
 from .publication import publish_front
-from .runlog import LOG_LIMITS, evaluation_from_record, member_from_record, plain
+from .front import FRONT_MEMBER
+from .runlog import LOG_LIMITS, RECORD_LIMITS, evaluation_from_record, member_from_record, plain
 from .settings import GPSettings
 
 logger = logging.getLogger(__name__)
@@ -66,7 +68,7 @@ class RunLog:
     path: Path
     run: Mapping[str, Any]  # the /run record as written
     generations: tuple[GenerationRow, ...]
-    front: tuple[Mapping[str, Any], ...] | None  # /front (front.json's records); None if the run did not finish
+    front: tuple[FrontMember, ...] | None  # /front (front.json's records); None if the run did not finish
     messages: tuple[LoggedMessage, ...]  # the complete messages, in file order
     truncated: bool  # the file ended before its footer (a killed run)
     trajectories: tuple[Mapping[str, Any], ...] = ()  # /trajectory records (msgpack, decoded)
@@ -159,7 +161,10 @@ def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
                                  None if workers is None else int(workers), lost))
                 lost = 0
             elif message.topic == "/front":
-                front = tuple(record["front"])
+                if not isinstance(record["front"], list):
+                    raise TypeError("/front: front must be an array")
+                front = tuple(FRONT_MEMBER.from_record(member, f"/front[{i}]", limits=RECORD_LIMITS)
+                              for i, member in enumerate(record["front"]))
     except (KeyError, IndexError, TypeError, ValueError) as error:
         raise RunLogError(f"{path}: malformed message: {error!r}"[:300]) from None
     found = analysis_log_path(path)
@@ -228,8 +233,7 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
     lines = [header] + ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in table]
     if log.front is not None:
         lines.append("final front:")
-        lines += [f"  {', '.join(map(_cost, (number_from_json(c, 'front') for c in m['costs'])))}  {m['law']}"
-                  for m in log.front]
+        lines += [f"  {', '.join(map(_cost, m.costs))}  {m.infix}" for m in log.front]
     if log.trajectories:
         lines.append(f"trajectories of {len(log.trajectories)} front law(s), {log.trajectories[0]['points']} of "
                      f"{log.trajectories[0]['samples']} samples each (/trajectory)")
@@ -257,7 +261,7 @@ def replay_json(log: RunLog) -> dict:
                          "front_size": r.front_size, "workers": r.workers, "workers_lost": r.workers_lost,
                          "seconds": r.seconds} for r in log.generations],
         "evaluations": log.evaluations, "cache_hits": log.cache_hits,
-        "front": None if log.front is None else list(log.front),
+        "front": None if log.front is None else [FRONT_MEMBER.to_record(m) for m in log.front],
         "trajectories": [{"index": t["index"], "law": t["law"], "status": t["status"], "points": t["points"],
                           "samples": t["samples"]} for t in log.trajectories],
         "analysis_path": None if log.analysis_path is None else str(log.analysis_path),
@@ -281,12 +285,8 @@ def front_publication(log: RunLog, source: FrontSource = FrontSource.REPLAY) -> 
                           f"(resume it with `crystalbox run --resume {log.path}`)")
     try:
         problem = problem_from_wire(log.settings["search_problem"])
-        laws = [(law_from_wire(record["tree"], problem.primitives, LOG_LIMITS),
-                 [number_from_json(c, "/front costs") for c in record["costs"]], [str(f) for f in record["flags"]])
-                for record in log.front]
+        laws = [(m.control_law(problem.primitives, LOG_LIMITS), m.costs, m.flags) for m in log.front]
     except (CrystalboxError, KeyError, TypeError, ValueError) as error:
-        if isinstance(error, RunLogError):
-            raise
         raise RunLogError(f"{log.path}: cannot rebuild the front: {error}"[:300]) from None
     if problem_hash(problem) != log.run["problem_hash"]:
         raise RunLogError(f"{log.path}: the logged problem does not hash to the logged problem_hash")

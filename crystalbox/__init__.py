@@ -6,8 +6,8 @@ The shared kernel of the coordinator, the workers and the analysis service, in t
   (``model``, ``topology``, ``problem``), the primitive registry and the control-law codec
   (``primitives``, ``expression``, ``corpus``), the reference simulation and frequency
   measures (``simulation``, ``frequency``, ``evaluation``), the evaluator protocol
-  (``evaluator``), the record codec (``records``)
-  and the configuration (``config``). It needs numpy, scipy, sympy, deap and msgpack, and
+  (``evaluator``), the record codec (``records``), a final front's member as a record
+  (``front``) and the configuration (``config``). It needs numpy, scipy, sympy, deap and msgpack, and
   never zenoh, numba, mcap or matplotlib;
 - the transport and log layer, :mod:`crystalbox.io`: the bus, its messages and the
   dispatcher, the MCAP run log, child processes.
@@ -33,6 +33,7 @@ _EXPORTS = {
     "law_from_deap": "expression", "law_from_wire": "expression", "law_to_deap": "expression",
     "law_to_wire": "expression", "make_law": "expression", "parse_infix": "expression", "simplified": "expression",
     "to_infix": "expression", "to_sympy": "expression",
+    "FrontMember": "front",
     "FrequencyMeasure": "frequency", "MeasureSettings": "frequency", "kuramoto_order_parameter": "frequency",
     "observed_frequencies": "frequency",
     "OscillatorNetwork": "model", "vector_field": "model", "vector_field_coefficients": "model",

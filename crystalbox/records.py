@@ -263,21 +263,11 @@ class Array(Kind):
 
 
 @dataclass(frozen=True, slots=True)
-class FittedConstants(Kind):
-    """A control law carried as its constants only; the receiver holds the tree and binds it.
+class Constants(Kind):
+    """Named constants, a tuple of ``(name, value)`` pairs: ``{name: value}`` in JSON, ``[[name, value], ...]`` on the wire.
 
-    The value is the law; its record is the constants, ``{name: value}`` in JSON and
-    ``[[name, value], ...]`` on the wire (finite values, names of at most ``max_name``
-    characters). Decoding needs ``law=`` (the tree sent), whose constants it replaces.
+    Values are finite and names at most ``max_name`` characters.
     """
-
-    context: ClassVar[str | None] = "law"
-
-    def unbind(self, value: Any) -> tuple[tuple[str, float], ...]:
-        return tuple(value.constants)
-
-    def bind(self, value: tuple[tuple[str, float], ...], given: Any) -> Any:
-        return given.with_constants(dict(value))
 
     def encode(self, value: tuple[tuple[str, float], ...], form: Form) -> Any:
         if form is Form.JSON:
@@ -301,6 +291,25 @@ class FittedConstants(Kind):
                 pairs.append((name.decode(pair[0], f"{where}[{i}].name", limits, form),
                               number.decode(pair[1], f"{where}[{i}].value", limits, form)))
         return tuple(pairs)
+
+    def schema(self) -> dict:
+        return {"type": "object", "additionalProperties": {"type": "number"}, "description": "{name: value}"}
+
+
+@dataclass(frozen=True, slots=True)
+class FittedConstants(Constants):
+    """A control law carried as its constants only (:class:`Constants`); the receiver holds the tree and binds it.
+
+    Decoding needs ``law=`` (the tree sent), whose constants it replaces.
+    """
+
+    context: ClassVar[str | None] = "law"
+
+    def unbind(self, value: Any) -> tuple[tuple[str, float], ...]:
+        return tuple(value.constants)
+
+    def bind(self, value: tuple[tuple[str, float], ...], given: Any) -> Any:
+        return given.with_constants(dict(value))
 
     def schema(self) -> dict:
         return {"type": "object", "additionalProperties": {"type": "number"},
@@ -446,7 +455,7 @@ def codec(record_type: type) -> RecordCodec:
 
 
 __all__ = [
-    "Array", "FittedConstants", "Form", "Integer", "Kind", "LIMITS", "NUMBER_SCHEMA", "Number", "Nullable",
-    "RecordCodec", "RecordError", "RecordField", "RecordLimits", "Text", "codec", "json_data", "json_number",
+    "Array", "Constants", "FittedConstants", "Form", "Integer", "Kind", "LIMITS", "NUMBER_SCHEMA", "Number",
+    "Nullable", "RecordCodec", "RecordError", "RecordField", "RecordLimits", "Text", "codec", "json_data", "json_number",
     "number_from_json", "record_field",
 ]

@@ -41,8 +41,9 @@ import msgpack
 
 from ..errors import CrystalboxError, ProtocolError
 from ..evaluation import Evaluation
-from ..expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire, to_infix
+from ..expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire
 from ..frequency import MeasureSettings
+from ..front import FrontMember
 from .keys import check_problem_hash, check_worker_id
 from ..model import OscillatorNetwork
 from ..primitives import Primitives
@@ -534,17 +535,11 @@ class FrontSource(enum.StrEnum):
     REPLAY = "replay"
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class FrontLaw:
-    """One law of a published front: its wire form (fitted constants), infix, costs, flags."""
-
-    tree: dict
-    infix: str
-    costs: tuple[float, ...]
-    flags: tuple[str, ...] = ()
-
-
 MAX_FRONT = 1024
+_FRONT_MEMBER = codec(FrontMember)
+#: What a receiver accepts in a published front's member; a tree may have as many tokens as
+#: the published problem's tree limits allow (then checked against them by ``control_laws``).
+FRONT_LIMITS = RecordLimits(max_items=1024, max_text=MAX_TEXT, max_name=128)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -556,12 +551,15 @@ class FrontPublication(Message):
     """
 
     SCHEMA: ClassVar[str] = _SCHEMA_PREFIX + "FrontPublication"
+    # Version 2: each law is :class:`~crystalbox.front.FrontMember`'s wire form
+    # ([law, tree, length, constants, costs, flags]); version 1 sent [tree, infix, costs, flags].
+    VERSION: ClassVar[int] = 2
     run_id: str
     problem_hash: str
     problem: Problem
     generation: int  # the last generation told (-1 if none)
     source: FrontSource
-    laws: tuple[FrontLaw, ...]
+    laws: tuple[FrontMember, ...]
     run_log: str | None = None
 
     @classmethod
@@ -571,9 +569,7 @@ class FrontPublication(Message):
         """From (law, costs, flags) triples; the infix is computed here."""
         return cls(run_id=run_id, problem_hash=problem_hash(problem), problem=problem, generation=generation,
                    source=FrontSource(source), run_log=run_log,
-                   laws=tuple(FrontLaw(tree=law_to_wire(law), infix=to_infix(law),
-                                       costs=tuple(float(c) for c in costs), flags=tuple(flags))
-                              for law, costs, flags in laws))
+                   laws=tuple(FrontMember.of(law, costs, flags) for law, costs, flags in laws))
 
     def control_laws(self) -> list[ControlLaw]:
         """The front's laws, validated against the problem's primitives and tree limits.
@@ -581,14 +577,20 @@ class FrontPublication(Message):
         Raises
         ------
         ProtocolError
-            Naming the first invalid law.
+            Naming the first invalid law, or one whose length or constants disagree with its tree.
         """
-        return _laws_from_wire([(f"front law {i}", item.tree) for i, item in enumerate(self.laws)], self.problem)
+        laws = []
+        for i, item in enumerate(self.laws):
+            try:
+                laws.append(item.control_law(self.problem.primitives, self.problem.limits))
+            except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
+                raise ProtocolError(f"front law {i}: {error}"[:300]) from None
+        return laws
 
     def _body(self) -> dict:
         return {"run_id": self.run_id, "problem_hash": self.problem_hash, "problem": problem_to_wire(self.problem),
                 "generation": self.generation, "source": self.source.value, "run_log": self.run_log,
-                "laws": [[item.tree, item.infix, list(item.costs), list(item.flags)] for item in self.laws]}
+                "laws": [_FRONT_MEMBER.to_record(item, Form.WIRE) for item in self.laws]}
 
     @classmethod
     def _from_body(cls, body: object) -> FrontPublication:
@@ -602,20 +604,12 @@ class FrontPublication(Message):
             source = FrontSource(body["source"])
         except ValueError:
             raise ProtocolError(f"unknown front source {body['source']!r:.40}") from None
-        laws = []
-        for i, item in enumerate(_list(body["laws"], "laws", max_len=MAX_FRONT)):
-            fields = _list(item, f"laws[{i}]", max_len=4)
-            if len(fields) != 4:
-                raise ProtocolError(f"laws[{i}] must be [tree, infix, costs, flags]")
-            tree, infix, costs, flags = fields
-            if not isinstance(tree, dict):
-                raise ProtocolError(f"laws[{i}].tree must be a map, got {type(tree).__name__}")
-            laws.append(FrontLaw(
-                tree=tree, infix=_str(infix, f"laws[{i}].infix"),
-                costs=tuple(_float(c, f"laws[{i}].costs[{j}]")
-                            for j, c in enumerate(_list(costs, f"laws[{i}].costs", max_len=64))),
-                flags=tuple(_str(f, f"laws[{i}].flags[{j}]", max_len=128)
-                            for j, f in enumerate(_list(flags, f"laws[{i}].flags", max_len=64)))))
+        limits = dataclasses.replace(FRONT_LIMITS, max_items=max(FRONT_LIMITS.max_items, problem.limits.max_nodes))
+        try:
+            laws = [_FRONT_MEMBER.from_record(item, f"laws[{i}]", limits=limits, form=Form.WIRE)
+                    for i, item in enumerate(_list(body["laws"], "laws", max_len=MAX_FRONT))]
+        except RecordError as error:
+            raise ProtocolError(str(error)[:300]) from None
         run_log = body["run_log"]
         publication = cls(run_id=_str(body["run_id"], "run_id", max_len=128), problem_hash=announced,
                           problem=problem, generation=_int(body["generation"], "generation", minimum=-1),

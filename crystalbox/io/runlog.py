@@ -16,7 +16,8 @@ are JSON (what people look at, Foxglove reads it) or msgpack (bulky arrays:
 trajectories, with a downsampled JSON preview channel beside). Non-finite floats in JSON
 follow :mod:`crystalbox.records` (``"nan"``, ``"inf"``, ``"-inf"``), and the
 /evaluation fields and their schema come from that module's codec of
-:class:`~crystalbox.evaluation.Evaluation`. Files are chunked (zstd, ~512 KiB) and
+:class:`~crystalbox.evaluation.Evaluation`, the /front records' from that of
+:class:`~crystalbox.front.FrontMember`. Files are chunked (zstd, ~512 KiB) and
 indexed; the header names the log kind and the format version (``library = "crystalbox
 run log 2"``), which the reader checks (versions 1 and 2 are read). :func:`read_log`
 reads front to back with MCAP's stream reader, so a file cut short by a kill is read up
@@ -48,6 +49,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 
 from ..errors import CrystalboxError
 from ..evaluation import Evaluation
+from ..front import FrontMember, WireTree
 from ..records import NUMBER_SCHEMA, codec
 
 logger = logging.getLogger(__name__)
@@ -84,9 +86,7 @@ class Encoding(enum.StrEnum):
 # ----------------------------------------------------------------------------- schemas
 
 NUMBERS = {"type": "array", "items": NUMBER_SCHEMA}
-TREE = {"type": "object", "required": ["tokens", "constants"],
-        "properties": {"tokens": {"type": "array", "items": {"type": ["string", "number"]}},
-                       "constants": {"type": "object", "additionalProperties": {"type": "number"}}}}
+TREE = WireTree().schema()
 _EVALUATION_FIELDS = codec(Evaluation).properties()
 _MEMBER = {"type": "object", "required": ["infix", "tree", "costs", "evaluation"],
            "properties": {"infix": {"type": "string"}, "tree": TREE, "costs": NUMBERS,
@@ -173,8 +173,7 @@ _SCHEMAS: dict[str, dict] = {
     },
     "/front": {
         "title": "crystalbox.Front", "type": "object", "required": ["front"],
-        "properties": {"front": {"type": "array", "items": {
-            "type": "object", "required": ["law", "tree", "length", "constants", "costs", "flags"]}}},
+        "properties": {"front": {"type": "array", "items": codec(FrontMember).schema()}},
     },
 }
 

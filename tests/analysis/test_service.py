@@ -56,9 +56,9 @@ def test_offline_analysis_of_a_run_log(finished_run, tmp_path, capsys):
     assert main(["analyze", str(run_dir / "run.mcap"), "--quick", "--laws", "1"]) == 0
     report = run_dir / "analysis" / "report.md"
     text = report.read_text(encoding="utf-8")
-    assert f"`{front[0]['law']}`" in text
+    assert f"`{front[0].infix}`" in text
     records = _analysis_records(run_dir / "analysis.mcap")
-    assert [r["law"]["infix"] for r in records] == [front[0]["law"]]
+    assert [r["law"]["infix"] for r in records] == [front[0].infix]
     assert records[0]["status"] == "ok" and records[0]["source"] == "replay"
     for figure in (run_dir / "analysis").glob("*.png"):
         assert matplotlib.image.imread(figure).ndim == 3

@@ -113,7 +113,7 @@ def finished_log(tiny_config, tmp_path_factory):
 
 
 def _laws(log) -> list[list]:
-    return [[member["law"], [float(c) for c in member["costs"]], member["flags"]] for member in log.front]
+    return [[member.infix, list(member.costs), list(member.flags)] for member in log.front]
 
 
 def test_a_publication_round_trips_and_rejects_what_breaks_the_problem(finished_log):
@@ -122,8 +122,8 @@ def test_a_publication_round_trips_and_rejects_what_breaks_the_problem(finished_
     assert publication.generation == finished_log.generations[-1].generation
     again = decode_message(publication.to_bytes())
     assert again == publication
-    assert [item.infix for item in again.laws] == [member["law"] for member in finished_log.front]
-    assert [law_to_wire(law) for law in again.control_laws()] == [m["tree"] for m in finished_log.front]
+    assert [item.infix for item in again.laws] == [member.infix for member in finished_log.front]
+    assert [law_to_wire(law) for law in again.control_laws()] == [m.tree for m in finished_log.front]
 
     foreign = parse_infix("x0", dataclasses.replace(publication.problem.primitives, sensors=("x0",)))
     bad_law = dataclasses.replace(publication, laws=(dataclasses.replace(publication.laws[0],

@@ -19,6 +19,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from coordinator import Progress, RunSettings, run
+from coordinator.front import FRONT_MEMBER
 from coordinator.replay import RunLogError, format_replay, read_run_log, replay_json
 from coordinator.runlog import SCHEMAS, subsample_indices
 from crystalbox import cli
@@ -91,7 +92,7 @@ def test_trajectories_are_the_front_laws_subsampled(config, uninterrupted):
     problem = config.search_problem
     log = read_run_log(uninterrupted.front_json.parent / "run.mcap")
     previews = read_log(log.path, topics=["/trajectory/preview"]).records("/trajectory/preview")
-    assert [t["law"] for t in log.trajectories] == [m["law"] for m in log.front]
+    assert [t["law"] for t in log.trajectories] == [m.infix for m in log.front]
     simulate = fast_trajectory(problem)
     n = problem.simulation.n_samples
     keep, keep_preview = subsample_indices(n, POINTS), subsample_indices(n, PREVIEW)
@@ -120,7 +121,7 @@ def test_replay_matches_the_run_result(uninterrupted):
          for g in uninterrupted.generations]
     assert all(r.workers is None for r in log.generations)  # in process
     assert (log.evaluations, log.cache_hits) == (uninterrupted.evaluations, uninterrupted.cache_hits)
-    assert list(log.front) == json.loads(uninterrupted.front_json.read_text())
+    assert [FRONT_MEMBER.to_record(m) for m in log.front] == json.loads(uninterrupted.front_json.read_text())
     summary = replay_json(log)
     assert json.loads(json.dumps(summary)) == summary and summary["finished"]
     assert len(summary["trajectories"]) == len(log.front)
@@ -152,8 +153,8 @@ def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tm
     log = read_run_log(run_log)
     continuation = _continuation_json()
     records = [{"run_id": log.run_id, "front_index": i, "source": "replay", "status": "ok",
-                "law": {"tree": member["tree"], "infix": member["law"]},
-                "simplified": {"infix": member["law"], "latex": "u", "tree": None},
+                "law": {"tree": member.tree, "infix": member.infix},
+                "simplified": {"infix": member.infix, "latex": "u", "tree": None},
                 "averaged_equations": {"variables": ["R0", "R1", "psi1"],
                                        "equations": [{"lhs": "\\dot R_0", "rhs": "\\frac{R_0}{2}"}]},
                 "equilibria": [{"state": [1.0, 1.2, 0.3], "stable": True, "eigenvalues": [[-0.1, 0.0]]},
@@ -341,7 +342,7 @@ def test_a_version_1_log_is_replayed(capsys):
     assert read_log(V1_LOG).version == 1 and LOG_FORMAT_VERSION == 2
     log = read_run_log(V1_LOG)
     assert log.run["format_version"] == 1 and not log.truncated and [r.generation for r in log.generations] == [0]
-    assert list(log.front) == json.loads(V1_FRONT.read_text())
+    assert [FRONT_MEMBER.to_record(m) for m in log.front] == json.loads(V1_FRONT.read_text())
     assert log.generations[0].best_costs == (0.0, 2.0) and log.evaluations == 15 and log.cache_hits == 1
     assert cli.main(["replay", str(V1_LOG)]) == 0
     out = capsys.readouterr().out
