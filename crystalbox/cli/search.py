@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
-from .common import add_measure_argument, add_namespace_argument
+from .common import add_measure_argument, add_namespace_argument, say
 
 
 def add_commands(commands) -> None:
@@ -183,7 +183,7 @@ def run_command(args: argparse.Namespace) -> int:
     from coordinator import RunSettings, load_search_config
     from coordinator import run as run_search
     from workers import LocalEvaluator
-    from workers.fast import fast_trajectory
+    from workers.fast import fast_trajectory, warm_up
 
     from ..io.processes import stop_processes
     from .analysis import finish_analysis, start_analysis_service
@@ -196,6 +196,12 @@ def run_command(args: argparse.Namespace) -> int:
                            config_toml=Path(args.config).read_text(encoding="utf-8"))
     if args.no_workers:  # show remote workers joining and leaving while the run waits for them
         logging.getLogger("crystalbox.io.dispatch").setLevel(logging.INFO)
+    # Compile the kernel once, here, before any child starts: on a cold numba cache every
+    # worker (and the analysis service) would otherwise compile it at once, on shared cores,
+    # and outlast the wait for workers; from a warm cache each loads it in a fraction of a second.
+    compiled = warm_up()
+    if compiled > 2.0:
+        say(f"evaluation kernel compiled in {compiled:.0f} s (cached for the workers and later runs)")
     service = None
     service_log = Path(out) / "logs" / "analysis-service.log"
     if args.analyze:
