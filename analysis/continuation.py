@@ -50,15 +50,13 @@ from .arclength import (
     PseudoArclength,
     correct_start,
     same_state,
-    sorted_eigenvalues,
     start_points,
 )
 from .branches import Branch, ContinuationResult, EndReason, PointKind
 
 __all__ = [
-    "CRYSTALBOX", "BranchPoint", "ContinuationProblem", "ContinuationSettings", "Crystalbox", "PseudoArclength",
-    "Trace", "continuation", "correct_start", "iterate_branch", "iterate_continuation", "make_branch", "on_branch",
-    "sorted_eigenvalues", "start_points", "trace_branch", "trace_branch_from",
+    "CRYSTALBOX", "Crystalbox", "Trace", "continuation", "iterate_branch", "iterate_continuation", "make_branch",
+    "on_branch", "trace_branch", "trace_branch_from",
 ]
 
 logger = logging.getLogger(__name__)

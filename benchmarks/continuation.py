@@ -18,15 +18,9 @@ import time
 
 import numpy as np
 
-from analysis.continuation import (
-    ContinuationProblem,
-    ContinuationSettings,
-    continuation,
-    correct_start,
-    make_branch,
-    start_points,
-    trace_branch,
-)
+from analysis.arclength import ContinuationProblem, ContinuationSettings, correct_start, start_points
+
+from analysis.continuation import continuation, make_branch, trace_branch
 from analysis.parameters import continuation_parameter
 from crystalbox import load_config, parse_infix
 

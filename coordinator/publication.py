@@ -2,7 +2,7 @@
 
 The run (as it ends) and ``crystalbox replay --publish`` push a
 :class:`~crystalbox.io.protocol.FrontPublication` to ``crystalbox/front`` as a query
-payload; every receiver serving that key (:func:`crystalbox.io.dispatch.serve_fronts`)
+payload; every receiver serving that key (``analysis.service.serve_fronts``)
 answers with a :class:`~crystalbox.io.protocol.FrontReceipt`, so the publisher learns who
 took it. A query, not a put: the bus has no publish/subscribe, and a receipt tells the
 publisher that nobody was listening instead of leaving it to guess.

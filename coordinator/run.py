@@ -70,7 +70,9 @@ from .settings import RunSettings, SearchConfig
 
 logger = logging.getLogger(__name__)
 
-WORKER_START_TIMEOUT = 60.0  # a cold numba cache compiles for ~7 s per process; cores may be shared
+# Workers load the compiled kernel from numba's cache in about a second (`crystalbox run` compiles it
+# first: 20-30 s cold on a shared 2-core machine, too long for every child to do at once).
+WORKER_START_TIMEOUT = 60.0
 WORKER_STOP_TIMEOUT = 10.0
 PUBLISH_TIMEOUT = 5.0  # seconds to wait for receivers' receipts of the final front
 

@@ -41,11 +41,10 @@ from crystalbox.expression import TreeLimits
 from crystalbox.frequency import kuramoto_order_parameter
 from crystalbox.simulation import IntegrationStatus
 from crystalbox.io.protocol import problem_hash, problem_to_wire
-from crystalbox.io.runlog import CHUNK_SIZE, LOG_FORMAT_VERSION, LogKind, LogWriter, schemas
+from crystalbox.io.runlog import LOG_FORMAT_VERSION, LogKind, LogWriter, schemas
 from crystalbox.records import RecordLimits, codec, json_number, number_from_json
 
 from .evolution import EvolutionSnapshot, Scored
-from .front import front_records
 from .settings import SearchConfig
 
 logger = logging.getLogger(__name__)
@@ -271,7 +270,7 @@ class RunLogWriter(LogWriter):
         self.flush()
 
 
-__all__ = ["CHUNK_SIZE", "EVALUATION", "LOG_FORMAT_VERSION", "RunLogWriter", "SCHEMAS", "TrajectoryLike",
+__all__ = ["EVALUATION", "LOG_FORMAT_VERSION", "RunLogWriter", "SCHEMAS", "TrajectoryLike",
            "evaluation_from_record", "evaluation_record",
-           "front_records", "generation_record", "run_record", "subsample_indices", "trajectory_records",
+           "generation_record", "run_record", "subsample_indices", "trajectory_records",
            "worker_record"]

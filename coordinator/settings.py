@@ -19,7 +19,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from crystalbox.config import CONSTANT_FIT_KEYS, ConfigTable, ProblemConfig, load_config
+from crystalbox.config import CONSTANT_FIT_KEYS, ConfigTable, ProblemConfig, load_config, probability
 from crystalbox.errors import ConfigError
 from crystalbox.evaluation import with_measure
 from crystalbox.frequency import FrequencyMeasure
@@ -111,10 +111,6 @@ class SearchConfig:
         return dataclasses.replace(self.problem, constant_fit=self.gp.constant_fit)
 
 
-def _probability(x: float) -> str | None:
-    return None if 0 <= x <= 1 else "in [0, 1]"
-
-
 def gp_settings(config: ProblemConfig) -> GPSettings:
     """``[gp]`` of ``config`` as :class:`GPSettings`, every key checked.
 
@@ -139,10 +135,10 @@ def gp_settings(config: ProblemConfig) -> GPSettings:
         tournament_size=table.integer("tournament_size", 2, minimum=1),
         breeding=table.choice("breeding", Breeding, Breeding.VAR_OR),
         crossover=table.choice("crossover", Crossover, Crossover.ONE_POINT),
-        crossover_probability=table.number("crossover_probability", 0.5, check=_probability),
+        crossover_probability=table.number("crossover_probability", 0.5, check=probability),
         crossover_max_height=table.integer("crossover_max_height", 20, minimum=0),
         mutation=table.choice("mutation", Mutation, Mutation.UNIFORM),
-        mutation_probability=table.number("mutation_probability", 0.2, check=_probability),
+        mutation_probability=table.number("mutation_probability", 0.2, check=probability),
         mutation_max_height=table.integer("mutation_max_height", 20, minimum=0),
         constant_optimizer=fit.optimizer,
         initial_constant=fit.initial,

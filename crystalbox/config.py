@@ -190,7 +190,8 @@ def _open_fraction(x: float) -> str | None:
     return None if 0 < x <= 1 else "in (0, 1]"
 
 
-def _probability(x: float) -> str | None:
+def probability(x: float) -> str | None:
+    """A check for ``ConfigTable.number``: None for a probability in [0, 1], else what it must be."""
     return None if 0 <= x <= 1 else "in [0, 1]"
 
 
@@ -250,7 +251,7 @@ def _coupling_matrix(coupling: _Table, name: str, size: int, clusters: tuple[int
     if topology is Topology.RING:
         options["neighbours"] = table.integer("neighbours", 1, minimum=1)
     elif topology is Topology.RANDOM:
-        options["probability"] = table.number("probability", check=_probability)
+        options["probability"] = table.number("probability", check=probability)
         options["seed"] = _seed(table)
     elif topology is Topology.HIERARCHICAL:
         if not clusters:

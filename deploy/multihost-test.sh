@@ -129,8 +129,9 @@ w2=$(start_worker "$ns_w2" "$work/open-w2.log" "$endpoint" CRYSTALBOX_BUS_CONFIG
 pids+=("$w1" "$w2")
 log "open bus: coordinator $run_pid, workers $w1 (W1) and $w2 (W2)"
 wait_for 90 "both workers to join" bash -c "[ \$(grep -c 'joined' '$work/open.err') -ge 2 ]"
-# Mid-run: once the first generation is under way, take W2's link down.
-wait_for 60 "the first progress report" grep -q "generation 0:" "$work/open.err"
+# Mid-run: once generation 0 is told (its progress line; generation 1 is then under way),
+# take W2's link down.
+wait_for 60 "the first progress report" grep -q "generation 0/" "$work/open.err"
 ip -n "$ns_w2" link set eth0 down
 log "W2's link is down"
 wait "$run_pid" || fail "the open-bus run failed: $(tail -5 "$work/open.err")"

@@ -304,17 +304,18 @@ def start_analysis_service(listen: str, laws: int, log: Path) -> subprocess.Pope
 _RELAY_PERIOD = 0.5
 
 
-def _relay(log: Path, offset: int) -> int:
-    """Copy what ``log`` holds beyond ``offset`` to stderr, whole lines only; the new offset."""
+def _relay(log: Path, offset: int, *, final: bool = False) -> int:
+    """Copy what ``log`` holds beyond ``offset`` to stderr, whole lines only (all of it when ``final``); the new offset."""
     try:
         with open(log, "rb") as source:
             source.seek(offset)
             data = source.read()
     except FileNotFoundError:
         return offset
-    complete = data[: data.rfind(b"\n") + 1]
+    complete = data if final else data[: data.rfind(b"\n") + 1]
     if complete:
-        sys.stderr.write(complete.decode("utf-8", errors="replace"))
+        text = complete.decode("utf-8", errors="replace")
+        sys.stderr.write(text if text.endswith("\n") else text + "\n")  # a child cut short ends mid-line
         sys.stderr.flush()
     return offset + len(complete)
 
@@ -334,7 +335,7 @@ def finish_analysis(service: subprocess.Popen, result, laws: int, log: Path) -> 
                     status = service.wait(timeout=_RELAY_PERIOD)
                 except subprocess.TimeoutExpired:
                     status = None
-                offset = _relay(log, offset)
+                offset = _relay(log, offset, final=status is not None)
                 if status is not None:
                     break
         except KeyboardInterrupt:

@@ -496,23 +496,6 @@ class Dispatcher:
             self._on_send(worker, len(task_ids))
 
 
-def evaluate_over_bus(connect: str, problem: Problem, laws: Sequence[ControlLaw], *, namespace: str = "",
-                      settings: DispatchSettings = DispatchSettings(),
-                      timeout: float | None = None) -> list[Evaluation]:
-    """Evaluate ``laws`` on the workers of the router at ``connect`` (``crystalbox evaluate --connect``).
-
-    Opens a client session, serves the problem by hash, dispatches, closes. While no
-    worker is connected a warning is logged every ``settings.idle_warning`` seconds.
-
-    Raises
-    ------
-    DispatchError
-        If ``timeout`` seconds pass or a candidate keeps failing.
-    """
-    with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace, settings=settings) as dispatcher:
-        return dispatcher.evaluate(laws, timeout=timeout)
-
-
 class DispatchedEvaluator:
     """The :class:`~crystalbox.evaluator.Evaluator` of a bus: laws go to whichever workers are connected.
 

@@ -34,7 +34,8 @@ from analysis.auto07p import (
     parse_diagram,
 )
 from analysis.branches import EndReason, PointKind
-from analysis.continuation import CRYSTALBOX, ContinuationProblem, continuation
+from analysis.arclength import ContinuationProblem
+from analysis.continuation import CRYSTALBOX, continuation
 from analysis.engine import Engine, continue_equilibria, continue_law
 from analysis.parameters import continuation_parameter
 

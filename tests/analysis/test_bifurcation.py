@@ -20,7 +20,8 @@ from scipy.optimize import brentq
 from analysis.averaging import average
 from analysis.bifurcation import bialternate, hopf_test
 from analysis.branches import EndReason, PointKind
-from analysis.continuation import ContinuationProblem, ContinuationSettings, continuation, correct_start
+from analysis.arclength import ContinuationProblem, ContinuationSettings, correct_start
+from analysis.continuation import continuation
 from analysis.equilibria import EquilibriumSettings, start_states
 from analysis.overrides import apply_overrides
 

@@ -20,14 +20,8 @@ import pytest
 
 from analysis.averaging import average
 from analysis.branches import EndReason, PointKind
-from analysis.continuation import (
-    ContinuationProblem,
-    ContinuationSettings,
-    continuation,
-    iterate_branch,
-    iterate_continuation,
-    start_points,
-)
+from analysis.arclength import ContinuationProblem, ContinuationSettings, start_points
+from analysis.continuation import continuation, iterate_branch, iterate_continuation
 from analysis.engine import continue_law
 from analysis.overrides import apply_overrides
 from analysis.parameters import apply_parameter, continuation_parameter, parameter_names

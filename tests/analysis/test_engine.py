@@ -14,7 +14,8 @@ import pytest
 
 from analysis.arclength import ContinuationProblem
 from analysis.branches import Branch, ContinuationResult, EndReason, PointKind, SpecialPoint
-from analysis.continuation import CRYSTALBOX, ContinuationSettings, Crystalbox, continuation
+from analysis.arclength import ContinuationSettings
+from analysis.continuation import CRYSTALBOX, Crystalbox, continuation
 from analysis.engine import Engine, continue_law
 from analysis.floquet import FloquetResult, FloquetStatus
 from analysis.parameters import continuation_parameter

@@ -12,10 +12,11 @@ import pytest
 
 from analysis import EquilibriumSettings, average, find_equilibria, is_synchronised
 from analysis.confirmation import Observable
-from analysis.continuation import ContinuationSettings
+from analysis.arclength import ContinuationSettings
 from analysis.figures import draw_bifurcation
 from analysis.parameters import continuation_parameter
-from analysis.continuation import ContinuationProblem, continuation
+from analysis.arclength import ContinuationProblem
+from analysis.continuation import continuation
 from analysis.report import analysis_record, stable_intervals, write_report
 from analysis.study import Stage, StageStatus, StudySettings, critical_points, locked_at, study_law
 from crystalbox import ControlLaw, CrystalboxError, Evaluation, Problem, parse_infix

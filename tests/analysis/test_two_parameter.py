@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from analysis.branches import EndReason, PointKind
-from analysis.continuation import ContinuationProblem, ContinuationSettings, continuation
+from analysis.arclength import ContinuationProblem, ContinuationSettings
+from analysis.continuation import continuation
 from analysis.parameters import continuation_parameters
 from analysis.two_parameter import contour_data, continue_curve
 

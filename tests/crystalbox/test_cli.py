@@ -233,23 +233,27 @@ def test_version_and_help_load_no_service():
     assert run("--help").returncode == 0
 
 
-@pytest.mark.slow
-def test_run_analyze_prints_the_analysis_after_the_search_table(tmp_path):
-    # make demo's job, shortened: the service's progress must not tear the search's final table.
-    from crystalbox.io.bus import free_tcp_endpoint
+def test_the_analysis_service_speaks_only_after_the_search_table(tmp_path, capsys):
+    # run --analyze: the service's output goes to its log while the search owns the terminal,
+    # and is relayed, in order and whole, once finish_analysis is called after the table.
+    from types import SimpleNamespace
 
-    out = tmp_path / "run"
-    result = subprocess.run(
-        [str(CRYSTALBOX), "run", "examples/sync.toml", "--population", "8", "--generations", "1", "--seed", "3",
-         "--workers", "1", "--listen", free_tcp_endpoint(), "--out", str(out), "--analyze", "--analysis-laws", "1"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=600, cwd=ROOT)
-    assert result.returncode == 0, result.stdout
-    lines = result.stdout.splitlines()
-    summary = next(i for i, line in enumerate(lines) if "front written to" in line)
-    table = lines.index(next(line for line in lines if line.startswith("Γ1")))
-    assert table < summary
-    service = (out / "logs" / "analysis-service.log").read_text(encoding="utf-8").splitlines()
-    relayed = [i for i, line in enumerate(lines) if line in service and re.match(r"\[\d\d:\d\d:\d\d\] ", line)]
-    assert relayed and min(relayed) > summary  # every line of the service comes after the table and summary
-    assert "report written to" in service[-1] or any("report written to" in line for line in service)
-    assert (out / "analysis" / "report.md").is_file() and (out / "analysis.mcap").is_file()
+    from crystalbox.cli.analysis import finish_analysis
+
+    log = tmp_path / "logs" / "analysis-service.log"
+    log.parent.mkdir()
+    with open(log, "wb") as output:
+        child = subprocess.Popen(
+            [sys.executable, "-c", "import sys, time\n"
+             "for i in range(5):\n    print(f'[00:00:0{i}] stage {i}', file=sys.stderr, flush=True); time.sleep(0.3)\n"
+             "print('[00:00:09] report written', end='', file=sys.stderr, flush=True)"],
+            stdout=output, stderr=subprocess.STDOUT)
+    result = SimpleNamespace(receipts=[SimpleNamespace(receiver=f"analysis-host-{child.pid}-beef")], front=[1, 2],
+                             run_log=tmp_path / "run.mcap")
+    print("the search's table")
+    assert capsys.readouterr().err == ""  # nothing of the service before it is relayed
+    finish_analysis(child, result, 0, log)
+    relayed = capsys.readouterr().err.splitlines()
+    # Every line, in order, the last one (no newline: the service was cut short) too.
+    assert relayed[1:] == [f"[00:00:0{i}] stage {i}" for i in range(5)] + ["[00:00:09] report written"]
+    assert "analysing the front (2 laws" in relayed[0] and str(log) in relayed[0]
