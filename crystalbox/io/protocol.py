@@ -33,7 +33,7 @@ import hashlib
 import math
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -308,21 +308,22 @@ def _rebuild(obj: object, hint: object, path: str, depth: int) -> object:
 
 
 
-def _laws_from_wire(trees: Sequence[tuple[str, object]], problem: Problem) -> list[ControlLaw]:
-    """``(label, wire tree)`` pairs as laws, each validated against the problem's primitives and tree limits.
+def _laws_from_wire(builders: Sequence[tuple[str, Callable[[], ControlLaw]]]) -> list[ControlLaw]:
+    """Laws a peer sent, each built (and so validated) by its ``(label, build)`` pair.
 
     Raises
     ------
     ProtocolError
-        Naming the first invalid tree by its label.
+        Naming the first law whose build failed, by its label.
     """
     laws = []
-    for label, tree in trees:
+    for label, build in builders:
         try:
-            laws.append(law_from_wire(tree, problem.primitives, problem.limits))
+            laws.append(build())
         except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
             raise ProtocolError(f"{label}: {error}"[:300]) from None
     return laws
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ProblemAnnouncement(Message):
@@ -403,8 +404,10 @@ class EvaluationRequest(Message):
         ProtocolError
             Naming the first invalid candidate.
         """
-        return _laws_from_wire([(f"candidate {i} (task {c.task_id})", c.law) for i, c in enumerate(self.candidates)],
-                               problem)
+        return _laws_from_wire([
+            (f"candidate {i} (task {c.task_id})",
+             lambda c=c: law_from_wire(c.law, problem.primitives, problem.limits))
+            for i, c in enumerate(self.candidates)])
 
 
 _EVALUATION = codec(Evaluation)
@@ -579,13 +582,9 @@ class FrontPublication(Message):
         ProtocolError
             Naming the first invalid law, or one whose length or constants disagree with its tree.
         """
-        laws = []
-        for i, item in enumerate(self.laws):
-            try:
-                laws.append(item.control_law(self.problem.primitives, self.problem.limits))
-            except (CrystalboxError, ValueError, TypeError, RecursionError) as error:
-                raise ProtocolError(f"front law {i}: {error}"[:300]) from None
-        return laws
+        return _laws_from_wire([
+            (f"front law {i}", lambda item=item: item.control_law(self.problem.primitives, self.problem.limits))
+            for i, item in enumerate(self.laws)])
 
     def _body(self) -> dict:
         return {"run_id": self.run_id, "problem_hash": self.problem_hash, "problem": problem_to_wire(self.problem),
