@@ -32,7 +32,8 @@ from .replay import (
     read_run_log,
     replay_json,
 )
-from .run import RunError, RunResult, run
+from .pool import RunError
+from .run import RunResult, run
 from .runlog import RunLogWriter
 from .search import SearchOutcome, search
 from .settings import GPSettings, RunSettings, SearchConfig, gp_settings, load_search_config, search_config

@@ -42,26 +42,23 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import logging
-import subprocess
 import time
 import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from crystalbox.errors import CrystalboxError
-from crystalbox.evaluation import Evaluation
 from crystalbox.evaluator import Evaluator
 from crystalbox.expression import ControlLaw
 from crystalbox.io.bus import DEFAULT_ROUTER_ENDPOINT, Bus
-from crystalbox.io.dispatch import DispatchedEvaluator, Dispatcher
-from crystalbox.io.processes import start_crystalbox, stop_processes
+from crystalbox.io.dispatch import DispatchedEvaluator
 from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource
 from crystalbox.problem import CostKind, Problem
 
 from .evolution import Scored
 from .front import front_json, front_table
 from .observers import Broadcast, GenerationRecord, Progress, ProgressObserver, RunLogObserver, SearchObserver
+from .pool import WORKER_START_TIMEOUT, PoolEvaluator, WorkerPool
 from .publication import publish_front
 from .replay import ResumeState, read_run_log, resume_state
 from .runlog import RunLogWriter, TrajectoryLike, run_record
@@ -70,17 +67,9 @@ from .settings import RunSettings, SearchConfig
 
 logger = logging.getLogger(__name__)
 
-# Workers load the compiled kernel from numba's cache in about a second (`crystalbox run` compiles it
-# first: 20-30 s cold on a shared 2-core machine, too long for every child to do at once).
-WORKER_START_TIMEOUT = 60.0
-WORKER_STOP_TIMEOUT = 10.0
 PUBLISH_TIMEOUT = 5.0  # seconds to wait for receivers' receipts of the final front
 
 TrajectoryFunction = Callable[[Problem], Callable[[ControlLaw], TrajectoryLike]]
-
-
-class RunError(CrystalboxError):
-    """A run cannot proceed: no worker came up, or all local workers died."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -133,7 +122,7 @@ def run(config: SearchConfig, settings: RunSettings, *, evaluator: Evaluator | N
 
     Raises
     ------
-    RunError
+    coordinator.pool.RunError
         If no local worker comes up within ``WORKER_START_TIMEOUT`` or all of them die.
     coordinator.replay.RunLogError
         If ``settings.resume`` is not a run log of this problem with a complete generation.
@@ -208,7 +197,7 @@ def _over_bus(config: SearchConfig, problem: Problem, settings: RunSettings, obs
     with (Bus.router(endpoint) as bus,
           DispatchedEvaluator(bus, settings=settings.dispatch, on_send=on_send,
                               on_event=observer.worker_event) as dispatched,
-          _WorkerPool(0 if settings.no_workers else count, endpoint, logs) as pool):
+          WorkerPool(0 if settings.no_workers else count, endpoint, logs) as pool):
         dispatcher = dispatched.dispatcher(problem)
         if pool.processes:
             pool.wait_until_up(dispatcher)
@@ -216,7 +205,7 @@ def _over_bus(config: SearchConfig, problem: Problem, settings: RunSettings, obs
             if not dispatcher.wait_for_workers(count, WORKER_START_TIMEOUT):
                 logger.warning("%d of %d remote workers connected after %.0f s; going on",
                                len(dispatcher.workers()), count, WORKER_START_TIMEOUT)
-        outcome = search(problem, config.gp, _PoolEvaluator(dispatched, dispatcher, pool), observer=observer,
+        outcome = search(problem, config.gp, PoolEvaluator(dispatched, dispatcher, pool), observer=observer,
                          resumed=resumed, workers_alive=lambda: len(dispatcher.workers()))
         receipts: tuple[FrontReceipt, ...] = ()
         if settings.publish:
@@ -231,63 +220,3 @@ def _over_bus(config: SearchConfig, problem: Problem, settings: RunSettings, obs
             except Exception as error:  # the front is on disk either way; a bus failure must not lose it
                 logger.warning("publishing the final front failed: %s", error)
         return outcome, receipts
-
-
-class _WorkerPool:
-    """``count`` local ``crystalbox worker --procs 1`` processes, one log each; stopped on exit."""
-
-    def __init__(self, count: int, endpoint: str, log_dir: Path) -> None:
-        self.count = count
-        self.endpoint = endpoint
-        self.log_dir = log_dir
-        self.processes: list[subprocess.Popen] = []
-
-    def __enter__(self) -> _WorkerPool:
-        try:
-            for i in range(self.count):
-                self.processes.append(start_crystalbox(["worker", "--connect", self.endpoint, "--procs", "1"],
-                                                       log=self.log_dir / f"worker-{i}.log"))
-        except BaseException:
-            self.__exit__()
-            raise
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        stop_processes(self.processes, WORKER_STOP_TIMEOUT)
-
-    def all_dead(self) -> bool:
-        return bool(self.processes) and all(process.poll() is not None for process in self.processes)
-
-    def wait_until_up(self, dispatcher: Dispatcher) -> None:
-        """Wait until every worker is live, or go on with those that are once ``WORKER_START_TIMEOUT`` passes.
-
-        Raises
-        ------
-        RunError
-            If all of them exit, or none is live by the deadline.
-        """
-        deadline = time.monotonic() + WORKER_START_TIMEOUT
-        # One-second waits on the liveliness event, so that dead processes are noticed too.
-        while not dispatcher.wait_for(lambda live: len(live) >= self.count, 1.0):
-            if self.all_dead():
-                raise RunError(f"all local workers exited (logs in {self.log_dir})")
-            if time.monotonic() >= deadline:
-                if dispatcher.workers():
-                    break
-                raise RunError(f"no worker came up within {WORKER_START_TIMEOUT} s (logs in {self.log_dir})")
-        logger.info("%d of %d workers up", len(dispatcher.workers()), self.count)
-
-
-class _PoolEvaluator:
-    """The bus evaluator, refusing to wait on local workers that are all gone."""
-
-    def __init__(self, dispatched: DispatchedEvaluator, dispatcher: Dispatcher, pool: _WorkerPool) -> None:
-        self._dispatched = dispatched
-        self._dispatcher = dispatcher
-        self._pool = pool
-
-    def evaluate(self, problem: Problem, laws: Sequence[ControlLaw], *,
-                 timeout: float | None = None) -> list[Evaluation]:
-        if self._pool.all_dead() and not self._dispatcher.workers():
-            raise RunError(f"all local workers exited (logs in {self._pool.log_dir})")
-        return self._dispatched.evaluate(problem, laws, timeout=timeout)
