@@ -180,10 +180,11 @@ def test_robust_measure_matches_the_reference_one(desync_config):
 
 # A seeded subset of the agreement study (benchmarks/agreement.py runs the whole corpus
 # over the full 2000-period window against the reference at rtol 1e-10). To keep CI
-# within its budget the subset runs 1000 periods at the preset's sample step: one zero
+# within its budget the subset is 16 trees (the reference simulations were 40 % of the
+# suite's time at 40) and runs 1000 periods at the preset's sample step: one zero
 # crossing is then worth pi/T = 6.9e-4, still inside the 1e-3 tolerance. One test per
 # tree, so that pytest-xdist spreads the reference simulations over the cores.
-AGREEMENT_SUBSET = random_laws(Primitives(), 40, seed=40, distinct=True)
+AGREEMENT_SUBSET = random_laws(Primitives(), 16, seed=40, distinct=True)
 
 
 @pytest.fixture(scope="module")
