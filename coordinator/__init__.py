@@ -14,9 +14,11 @@ from .front import front_json, front_records, front_table
 from .observers import (
     Broadcast,
     EvaluationsDone,
+    FrontFilesObserver,
     GenerationAsked,
     GenerationRecord,
     GenerationTold,
+    LogPromotionObserver,
     Progress,
     ProgressObserver,
     RunLogObserver,
@@ -33,16 +35,18 @@ from .replay import (
     replay_json,
 )
 from .pool import RunError
-from .run import RunResult, run
+from .run import RunResult, logged_search_config, run
 from .runlog import RunLogWriter
 from .search import SearchOutcome, search
 from .settings import GPSettings, RunSettings, SearchConfig, gp_settings, load_search_config, search_config
 
 __all__ = [
     "Broadcast", "CacheStats", "EvaluationCache", "EvaluationsDone", "Evolution", "EvolutionSnapshot",
-    "GPSettings", "GenerationAsked", "GenerationRecord", "GenerationSummary", "GenerationTold", "Progress",
+    "GPSettings", "GenerationAsked", "GenerationRecord", "GenerationSummary", "GenerationTold",
+    "LogPromotionObserver", "Progress",
     "ProgressObserver", "RunError", "RunLog", "RunLogError", "RunLogObserver", "RunLogWriter", "RunResult",
     "RunSettings", "Scored", "SearchConfig", "SearchObserver", "SearchOutcome", "evolve", "format_replay",
     "front_json", "front_publication", "front_records", "front_table", "gp_settings", "load_search_config",
+    "logged_search_config",
     "publish_front", "publish_replay", "read_run_log", "replay_json", "run", "search", "search_config",
 ]

@@ -10,28 +10,36 @@ The loop (:func:`coordinator.search.search`) notifies each observer, in order, o
 - ``front_final(front)``: the search is over (the bus, if any, is still open).
 
 :class:`RunLogObserver` writes ``run.mcap`` from these (the log is an observer, not part
-of the loop); :class:`ProgressObserver` turns them into :class:`Progress` reports for a
-display. An observer that raises stops the run (``KeyboardInterrupt`` from a display,
-say); the log is finished in the run's ``finally`` either way.
+of the loop); :class:`LogPromotionObserver` puts it in place once the run is running
+(:mod:`crystalbox.io.rundir`); :class:`FrontFilesObserver` writes ``front.json`` and
+``front.txt`` as the search ends, placed before the log so that they are on disk before
+the log's trajectories and ``/front``; :class:`ProgressObserver` turns them into
+:class:`Progress` reports for a display. An observer that raises stops the run
+(``KeyboardInterrupt`` from a display, say); the log is finished in the run's ``finally``
+either way. A failed write of the log or of the front files is an
+:class:`~crystalbox.io.rundir.OutputWriteError` naming the file.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 import concurrent.futures
+import contextlib
+import dataclasses
 import logging
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from crystalbox.evaluation import Evaluation
 from crystalbox.expression import ControlLaw
 from crystalbox.io.dispatch import WorkerEvent
+from crystalbox.io.rundir import OutputWriteError, RunDirectory
+from crystalbox.problem import CostKind, Problem
 
 from .evolution import EvolutionSnapshot, Scored
-from .front import front_records
+from .front import front_json, front_records, front_table
 from .replay import ResumeState
 from .runlog import (
     RunLogWriter,
@@ -104,7 +112,7 @@ class Progress:
     done: int  # evaluations of this generation answered (cache hits included)
     total: int  # laws this generation asks for
     per_second: float  # fresh evaluations per second over this generation so far
-    workers_alive: int
+    workers_alive: int  # 0 in process; over the bus, 0 means no worker is connected
     best_first_cost: float | None  # None until the first generation is told
     cache_hits: int  # of this generation so far
     best_costs: tuple[float, ...] | None = None  # each cost's minimum over the population; None likewise
@@ -180,6 +188,20 @@ class ProgressObserver(SearchObserver):
     def generation_asked(self, asked: GenerationAsked) -> None:
         self._asked = asked
 
+    def worker_event(self, event: WorkerEvent) -> None:
+        # Workers come and go while a slice is out, when no evaluation comes back to report: the
+        # display learns from the event (the last worker gone is "no worker connected" at once).
+        asked, last = self._asked, self._last
+        if asked is None or (last is not None and last.generation == asked.generation
+                             and last.workers_alive == event.live):
+            return
+        if last is None or last.generation != asked.generation:
+            last = Progress(generation=asked.generation, done=asked.cache_hits, total=len(asked.laws),
+                            per_second=0.0, workers_alive=event.live, best_first_cost=self._best,
+                            cache_hits=asked.cache_hits, best_costs=self._best_costs)
+        self._last = dataclasses.replace(last, workers_alive=event.live)
+        self._report(self._last)
+
     def evaluations_done(self, done: EvaluationsDone) -> None:
         asked = self._asked
         assert asked is not None and asked.generation == done.generation, "evaluations before their generation"
@@ -236,22 +258,32 @@ class RunLogObserver(SearchObserver):
         self._preview_points = preview_points
         self._generation: int | None = None
 
+    @contextlib.contextmanager
+    def _writing(self) -> Iterator[None]:
+        """Time the block; a failed write (disk full, I/O error) as an :class:`OutputWriteError` naming the log."""
+        try:
+            with self.writer.timed():
+                yield
+        except OSError as error:
+            raise OutputWriteError(self.writer.path, error) from error
+
     def resumed(self, state: ResumeState) -> None:
         # The old log's history goes in unchanged, so that the new log is complete and resumable in turn.
-        for message in state.history:
-            self.writer.write_bytes(message.topic, message.data, log_time=message.log_time,
-                                    publish_time=message.publish_time)
-        self.writer.end_generation()
+        with self._writing():
+            for message in state.history:
+                self.writer.write_bytes(message.topic, message.data, log_time=message.log_time,
+                                        publish_time=message.publish_time)
+            self.writer.end_generation()
 
     def generation_asked(self, asked: GenerationAsked) -> None:
         self._generation = asked.generation
 
     def worker_event(self, event: WorkerEvent) -> None:
-        with self.writer.timed():
+        with self._writing():
             self.writer.write("/worker", worker_record(event, self._generation), log_time=event.time)
 
     def generation_told(self, told: GenerationTold) -> None:
-        with self.writer.timed():
+        with self._writing():
             first: set[tuple] = set()
             for candidate, (law, evaluation) in enumerate(zip(told.laws, told.evaluations, strict=True)):
                 key = (law.tokens, law.constants)
@@ -268,7 +300,7 @@ class RunLogObserver(SearchObserver):
             self.writer.end_generation()
 
     def front_final(self, front: tuple[Scored, ...]) -> None:
-        with self.writer.timed():
+        with self._writing():
             if self._trajectories is not None:
                 self._log_trajectories(front, self._trajectories.result())
             self.writer.write("/front", {"front": front_records(front)})
@@ -290,3 +322,100 @@ class RunLogObserver(SearchObserver):
             self.writer.write("/trajectory", full)
             self.writer.write("/trajectory/preview", preview)
         logger.info("trajectories of %d front law(s) logged in %.2f s", len(front), time.perf_counter() - started)
+
+
+class LogPromotionObserver(SearchObserver):
+    """Puts the run's log in place once the run is running; remembers where its last complete generation ends.
+
+    The log is written as ``run.mcap.partial`` and renamed onto ``run.mcap``
+    (:meth:`~crystalbox.io.rundir.RunDirectory.promote_log`) after the first evaluations come
+    back, or the first generation is told (every law a cache hit): by then the router and
+    the workers are up and a resumed history is in the file. Told after
+    :class:`RunLogObserver`, so that what it measures is flushed.
+
+    Parameters
+    ----------
+    directory
+        The held run directory whose ``run.mcap.partial`` holds the open log (its /run written).
+    """
+
+    def __init__(self, directory: RunDirectory) -> None:
+        self.directory = directory
+        self.complete_size = directory.current_log.stat().st_size  # /run, flushed as the writer opened
+        self.last_generation: int | None = None  # the log's last complete generation
+
+    def resumed(self, state: ResumeState) -> None:
+        self.last_generation = state.generation
+        self._mark()
+
+    def evaluations_done(self, done: EvaluationsDone) -> None:
+        self.promote()
+
+    def generation_told(self, told: GenerationTold) -> None:
+        self.last_generation = told.generation
+        self._mark()
+        self.promote()
+
+    def promote(self) -> None:
+        """Rename the log into place now (idempotent).
+
+        Raises
+        ------
+        OutputWriteError
+            If the fsync or the rename fails (``run.mcap`` unchanged).
+        """
+        if self.directory.promoted:
+            return
+        try:
+            self.directory.promote_log()
+        except OSError as error:
+            raise OutputWriteError(self.directory.log, error) from error
+
+    def _mark(self) -> None:
+        self.complete_size = self.directory.current_log.stat().st_size
+
+
+class FrontFilesObserver(SearchObserver):
+    """Writes ``front.json`` and then ``front.txt`` as the search ends, each replaced atomically.
+
+    Told before :class:`RunLogObserver`, so that the front is on disk before the log's
+    trajectories and its ``/front`` (a disk that fills at the end loses neither file to
+    the log). ``front.json`` first: it is the data; the table is derived from it.
+
+    Parameters
+    ----------
+    directory
+        The held run directory.
+    problem
+        The search problem: its costs name the table's columns.
+
+    Raises
+    ------
+    OutputWriteError
+        From :meth:`front_final`, naming the file that could not be written (it is then
+        unchanged; ``front.txt`` is not attempted after a failed ``front.json``).
+    """
+
+    def __init__(self, directory: RunDirectory, problem: Problem) -> None:
+        self.directory = directory
+        costs = problem.objectives.costs
+        paper_costs = len(costs) == 2 and costs[1] is CostKind.LENGTH and not problem.objectives.needs_trajectory
+        self._cost_names = None if paper_costs else [kind.value for kind in costs]
+        self.written: list[str] = []  # file names written, in order
+
+    @property
+    def json_path(self) -> Path:
+        return self.directory.path / "front.json"
+
+    @property
+    def table_path(self) -> Path:
+        return self.directory.path / "front.txt"
+
+    def front_final(self, front: tuple[Scored, ...]) -> None:
+        for path, text in ((self.json_path, lambda: front_json(front)),
+                           (self.table_path, lambda: front_table(front, self._cost_names))):
+            try:
+                self.directory.write_text(path.name, text())
+            except OSError as error:
+                raise OutputWriteError(path, error) from error
+            self.written.append(path.name)

@@ -15,15 +15,19 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from crystalbox.config import CONSTANT_FIT_KEYS, ConfigTable, ProblemConfig, load_config, probability
-from crystalbox.errors import ConfigError
+from crystalbox.errors import ConfigError, CrystalboxError
 from crystalbox.evaluation import with_measure
 from crystalbox.frequency import FrequencyMeasure
 from crystalbox.io.dispatch import DispatchSettings
+from crystalbox.io.protocol import problem_from_wire, problem_hash
 from crystalbox.problem import ConstantFit, ConstantOptimizer, Problem
 
 TRAJECTORY_POINTS = 2000  # samples of each final-front law's trajectory kept in /trajectory
@@ -184,6 +188,67 @@ def load_search_config(path: str | Path) -> SearchConfig:
         raise ConfigError(f"{Path(path)}: {error}") from None
 
 
+def logged_search_config(run: Mapping[str, Any], where: str) -> SearchConfig:
+    """The configuration a logged run searched with, overrides included, from its ``/run`` record.
+
+    ``crystalbox run --resume LOG`` without a configuration file runs with this. The
+    problem comes from ``settings.search_problem`` (the canonical wire form, validated as a
+    peer's problem is), the GP from ``settings.gp`` (as :func:`coordinator.runlog.plain`
+    wrote it); the result is checked to give back exactly the logged ``settings.problem``,
+    ``settings.gp`` and ``problem_hash``, so that a resume from it is the logged run.
+
+    Parameters
+    ----------
+    run
+        The ``/run`` record.
+    where
+        The log's path, for messages.
+
+    Raises
+    ------
+    ConfigError
+        If the record does not rebuild into the configuration it describes.
+    """
+    from .runlog import plain  # here: coordinator.runlog imports this module
+
+    try:
+        settings = run["settings"]
+        search_problem = problem_from_wire(settings["search_problem"])
+        gp = _gp_from_record(settings["gp"])
+        config = SearchConfig(problem=dataclasses.replace(search_problem, constant_fit=ConstantFit()), gp=gp,
+                              description=str(settings.get("description", "")))
+        same = (plain(config.problem) == settings["problem"] and plain(config.gp) == settings["gp"]
+                and problem_hash(config.search_problem) == run["problem_hash"])
+    except (CrystalboxError, KeyError, TypeError, ValueError) as error:
+        raise ConfigError(f"{where}: cannot rebuild the logged configuration ({error}); "
+                          f"give the configuration file as well"[:400]) from None
+    if not same:
+        raise ConfigError(f"{where}: the logged configuration does not rebuild into the logged problem and [gp] "
+                          f"(written by another version?); give the configuration file as well")
+    return config
+
+
+def _gp_from_record(record: object) -> GPSettings:
+    """:class:`GPSettings` from its logged form (enums by value); every field, typed as logged."""
+    if not isinstance(record, Mapping):
+        raise TypeError("settings.gp must be a map")
+    fields = {field.name: field for field in dataclasses.fields(GPSettings)}
+    unknown = sorted(set(record) - set(fields))
+    missing = sorted(name for name, field in fields.items()
+                     if name not in record and field.default is dataclasses.MISSING)
+    if unknown or missing:
+        raise ValueError(f"settings.gp: unknown {unknown}, missing {missing}")
+    values: dict[str, Any] = {}
+    for name, value in record.items():
+        default = fields[name].default
+        if isinstance(default, enum.Enum):
+            value = type(default)(value)
+        elif isinstance(value, bool) or not isinstance(value, (int, float, type(None))):
+            raise TypeError(f"settings.gp.{name} must be a number, got {type(value).__name__}")
+        values[name] = value
+    return GPSettings(**values)
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunSettings:
     """How one run is carried out (``crystalbox run``'s options), validated as it is built.
@@ -206,7 +271,10 @@ class RunSettings:
         wait (up to the run's worker start timeout) until that many are connected.
     resume
         A killed run's ``run.mcap``: continue from its last complete generation (same
-        configuration and overrides; it may be ``out_dir/run.mcap`` itself).
+        configuration and overrides, checked; :func:`logged_search_config` gives them; it
+        may be ``out_dir/run.mcap`` itself, which is replaced only once the resumed run is
+        running). A log with no complete generation restarts the run from its
+        configuration and seed.
     config_toml
         The configuration's TOML text, recorded in the log as given.
     dispatch
@@ -217,6 +285,14 @@ class RunSettings:
         Write ``run.mcap`` (False: none, for measuring the logging overhead).
     publish
         A run over the bus publishes its final front on ``crystalbox/front`` as it ends.
+    worker_wait
+        Seconds the run waits with no worker connected before it fails (a
+        :class:`~coordinator.pool.RunError` naming the endpoint, the local workers that
+        exited and the resume command; the log is finished and resumable). None: it waits
+        as long as it takes, warning periodically. It sets the dispatcher's
+        ``DispatchSettings.worker_wait``.
+    insecure
+        Allow a non-loopback ``listen`` endpoint without TLS (refused otherwise).
 
     Raises
     ------
@@ -239,6 +315,8 @@ class RunSettings:
     preview_points: int = PREVIEW_POINTS
     log: bool = True
     publish: bool = True
+    worker_wait: float | None = None
+    insecure: bool = False
 
     def __post_init__(self) -> None:
         # Paths as given (str or Path), kept as Path: frozen, so through object.__setattr__.
@@ -254,6 +332,10 @@ class RunSettings:
         for name in ("trajectory_points", "preview_points"):
             if getattr(self, name) < 2:
                 raise ConfigError(f"{name} must be >= 2, got {getattr(self, name)}")
+        if self.worker_wait is not None and (isinstance(self.worker_wait, bool)
+                                             or not isinstance(self.worker_wait, (int, float))
+                                             or not math.isfinite(self.worker_wait) or self.worker_wait <= 0):
+            raise ConfigError(f"worker_wait must be a number of seconds > 0, got {self.worker_wait!r}")
         if self.measure is not None and not isinstance(self.measure, FrequencyMeasure):
             known = [m.value for m in FrequencyMeasure]
             if self.measure not in known:

@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
 from .common import add_measure_argument, add_namespace_argument, say
+
+if TYPE_CHECKING:
+    from ..io.rundir import RunDirectory
 
 
 def add_commands(commands) -> None:
@@ -19,9 +24,13 @@ def add_commands(commands) -> None:
         help="run the GP search: embedded router, local workers, the final front",
         description="Run the NSGA-II genetic-programming search of a problem: host a Zenoh router, start one "
         "worker per core (or --workers N), evaluate generation after generation, print the final front and "
-        "write it to the run directory (front.json, front.txt).",
+        "write it to the run directory (front.json, front.txt, run.mcap). One run at a time holds a run "
+        "directory. To continue a killed run: crystalbox run --resume DIR/run.mcap --out DIR (its "
+        "configuration and overrides come from the log).",
     )
-    rn.add_argument("config", help="problem configuration (TOML), e.g. examples/sync.toml")
+    rn.add_argument("config", nargs="?",
+                    help="problem configuration (TOML), e.g. examples/sync.toml; with --resume it may be left out "
+                    "(the logged one is used)")
     rn.add_argument("--population", type=int, help="override gp.population")
     rn.add_argument("--generations", type=int, help="override gp.generations")
     rn.add_argument("--seed", type=int, help="override gp.seed")
@@ -31,7 +40,14 @@ def add_commands(commands) -> None:
     rn.add_argument("--no-workers", action="store_true", help="start no local worker; wait for remote ones")
     add_measure_argument(rn)
     rn.add_argument("--resume", metavar="RUN.mcap",
-                    help="continue a killed run from its last complete generation (same config and overrides)")
+                    help="continue a killed run from its last complete generation; the configuration and overrides "
+                    "are the logged ones (any given must match); a log with no complete generation starts the "
+                    "run again from its configuration and seed")
+    rn.add_argument("--worker-wait", type=_seconds, metavar="S",
+                    help="fail the run (its log resumable) after S seconds with no worker connected "
+                    "(default: wait, warning every few seconds)")
+    rn.add_argument("--insecure", action="store_true",
+                    help="allow a non-loopback --listen without TLS")
     rn.add_argument("--analyze", action="store_true",
                     help="start the analysis service: when the run ends it analyses the final front and writes "
                     "report.md with figures into DIR/analysis")
@@ -74,12 +90,17 @@ class ProgressDisplay:
         The names of the costs, in order, for the "best" column.
     stream
         Where to draw (default ``sys.stderr``).
+    over_bus
+        The run evaluates over the bus: no worker connected is shown as such ("no worker
+        connected", in red on a terminal, and at once as a plain line), not as "0 workers".
     """
 
-    def __init__(self, generations: int, costs: list[str], stream=None) -> None:
+    def __init__(self, generations: int, costs: list[str], stream=None, *, over_bus: bool = False) -> None:
         self.generations = generations
         self.costs = costs
         self.stream = sys.stderr if stream is None else stream
+        self.over_bus = over_bus
+        self._workers: int | None = None  # the workers count last reported
         self.started = time.perf_counter()
         self._live = None
         self._swapped: list = []
@@ -111,10 +132,17 @@ class ProgressDisplay:
     def __call__(self, report) -> None:
         if report.done == report.total:
             self._finished.setdefault(report.generation, time.perf_counter())
+        gone = self.over_bus and report.workers_alive == 0 and self._workers != 0
+        self._workers = report.workers_alive
         if self._live is not None:
             self._live.update(self._render(report))
-        elif report.told:
+        elif report.told or gone:  # the last worker gone is news now, not at the end of the generation
             print(self.line(report), file=self.stream, flush=True)
+
+    def _workers_text(self, report) -> str:
+        if self.over_bus and report.workers_alive == 0:
+            return "no worker connected"
+        return f"{report.workers_alive} workers"
 
     def eta(self, report) -> tuple[float | None, float | None]:
         """Seconds left in this generation and in the run (None until a rate is known)."""
@@ -133,7 +161,7 @@ class ProgressDisplay:
         left, total_left = self.eta(report)
         return (f"generation {report.generation}/{self.generations}: {report.done}/{report.total} evaluated, "
                 f"{report.per_second:.0f}/s, ETA {_duration(total_left if total_left is not None else left)}, "
-                f"{report.workers_alive} workers, best {self._best(report)}, cache hits {report.cache_hits}")
+                f"{self._workers_text(report)}, best {self._best(report)}, cache hits {report.cache_hits}")
 
     def _best(self, report) -> str:
         if report.best_costs is None:
@@ -153,7 +181,9 @@ class ProgressDisplay:
                       ProgressBar(total=max(report.total, 1), completed=report.done, width=30),
                       f"{report.done}/{report.total} evaluated", f"{report.per_second:.0f}/s",
                       f"ETA generation {_duration(left)}, run {_duration(total_left)}")
-        table.add_row(f"workers {report.workers_alive}", f"best {self._best(report)}",
+        workers = self._workers_text(report)
+        table.add_row(f"[bold red]{workers}[/]" if report.workers_alive == 0 and self.over_bus else workers,
+                      f"best {self._best(report)}",
                       f"cache hits {report.cache_hits}", "", f"elapsed {_duration(time.perf_counter() - self.started)}")
         return table
 
@@ -179,21 +209,55 @@ def _duration(seconds: float | None) -> str:
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
 
 
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return value
+
+
 def run_command(args: argparse.Namespace) -> int:
+    from ..io.rundir import RunDirectory
+
+    with contextlib.ExitStack() as held:
+        # The run directory is held before anything in it is touched and before the services
+        # are even imported (seconds on a loaded machine): a second run on it fails at once.
+        # Without --out the directory's name needs the configuration (a new, time-stamped one).
+        directory = None if args.out is None else held.enter_context(RunDirectory(args.out))
+        return _run_held(args, directory, held)
+
+
+def _run_held(args: argparse.Namespace, directory: RunDirectory | None, held: contextlib.ExitStack) -> int:
     from coordinator import RunSettings, load_search_config
     from coordinator import run as run_search
+    from coordinator.run import logged_search_config
     from workers import LocalEvaluator
     from workers.fast import fast_trajectory, warm_up
 
+    from ..errors import ConfigError
     from ..io.processes import stop_processes
+    from ..io.rundir import RunDirectory
     from .analysis import finish_analysis, start_analysis_service
 
-    config = load_search_config(args.config)
+    if args.config is not None:
+        config = load_search_config(args.config)
+        config_toml = Path(args.config).read_text(encoding="utf-8")
+    elif args.resume is not None:  # the logged configuration, overrides included; given ones are checked
+        config, config_toml = logged_search_config(args.resume)
+    else:
+        raise ConfigError("crystalbox run needs a configuration file, or --resume RUN.mcap to continue a logged run")
     out = args.out or Path("runs") / f"{config.problem.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     settings = RunSettings(out_dir=out, workers=args.workers, population=args.population,
                            generations=args.generations, seed=args.seed, measure=args.measure, listen=args.listen,
-                           no_workers=args.no_workers, resume=args.resume,
-                           config_toml=Path(args.config).read_text(encoding="utf-8"))
+                           no_workers=args.no_workers, resume=args.resume, config_toml=config_toml,
+                           worker_wait=args.worker_wait, insecure=args.insecure)
+    if args.analyze and settings.in_process:
+        raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
+    if directory is None:
+        directory = held.enter_context(RunDirectory(settings.out_dir))
     if args.no_workers:  # show remote workers joining and leaving while the run waits for them
         logging.getLogger("crystalbox.io.dispatch").setLevel(logging.INFO)
     # Compile the kernel once, here, before any child starts: on a cold numba cache every
@@ -205,17 +269,14 @@ def run_command(args: argparse.Namespace) -> int:
     service = None
     service_log = Path(out) / "logs" / "analysis-service.log"
     if args.analyze:
-        if settings.in_process:
-            from ..errors import ConfigError
-
-            raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
         service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws, service_log)
     searched = settings.applied(config)
-    display = ProgressDisplay(searched.gp.generations, [kind.value for kind in searched.problem.objectives.costs])
+    display = ProgressDisplay(searched.gp.generations, [kind.value for kind in searched.problem.objectives.costs],
+                              over_bus=not settings.in_process)
     try:
         with display:
             result = run_search(config, settings, evaluator=LocalEvaluator() if settings.in_process else None,
-                                progress=display, trajectory=fast_trajectory)
+                                progress=display, trajectory=fast_trajectory, directory=directory)
     except BaseException:
         if service is not None:
             stop_processes([service], 10.0)
@@ -227,7 +288,7 @@ def run_command(args: argparse.Namespace) -> int:
         f"front written to {result.front_json}, log to {result.run_log}",
         flush=True,
     )
-    if service is not None:
+    if service is not None:  # the analysis is written into the run directory: still held
         finish_analysis(service, result, args.analysis_laws, service_log)
     return 0
 

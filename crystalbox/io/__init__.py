@@ -7,7 +7,9 @@
   one msgpack codec, checked against the receiver's limits.
 - :mod:`crystalbox.io.dispatch`: farms evaluations out to workers and collects replies.
 - :mod:`crystalbox.io.runlog`: the MCAP run and analysis logs (writer, reader, schemas).
-- :mod:`crystalbox.io.processes`: starting and stopping child processes.
+- :mod:`crystalbox.io.processes`: starting, supervising and stopping child processes.
+- :mod:`crystalbox.io.rundir`: the run directory: its lock, the log's placement (written as
+  ``run.mcap.partial``, renamed into place once the run runs), files replaced atomically.
 
 This layer imports the core (``crystalbox.*``) and never a service or the command line;
 the core never imports it. Import the modules by their full names: importing this

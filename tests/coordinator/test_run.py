@@ -169,3 +169,23 @@ def test_observers_see_the_loop_in_order_and_the_log_is_one_of_them(short_sync, 
     assert [r.generation for r in log.generations] == [t.generation for t in recorder.told]
     assert [r.evaluated for r in log.generations] == [t.record.evaluated for t in recorder.told]
     assert sum(m.topic == "/evaluation" for m in log.messages) == sum(len(t.laws) for t in recorder.told)
+
+
+def test_a_non_loopback_listen_needs_tls_or_insecure(short_sync, tmp_path):
+    """Off loopback without TLS the run's router is refused before anything listens; ``insecure`` lets it past.
+
+    192.0.2.1 (TEST-NET-1) is no address of this host: with ``insecure`` the router gets past
+    the check and fails to bind, so nothing ever listens off loopback here.
+    """
+    from crystalbox.cli import build_parser
+    from crystalbox.io.bus import BusConfigError, BusConnectError
+
+    listen = "tcp/192.0.2.1:7447"
+    with pytest.raises(BusConfigError, match="refusing to listen on tcp/192.0.2.1:7447 without TLS"):
+        run(short_sync, RunSettings(out_dir=tmp_path / "refused", workers=1, listen=listen))
+    with pytest.raises(BusConnectError, match="cannot start a router on tcp/192.0.2.1:7447"):
+        run(short_sync, RunSettings(out_dir=tmp_path / "insecure", workers=1, listen=listen, insecure=True))
+    assert [path.name for path in (tmp_path / "insecure").iterdir()] == [".lock"]  # no log was started
+    parser = build_parser()
+    assert parser.parse_args(["run", "x.toml", "--insecure"]).insecure
+    assert not parser.parse_args(["run", "x.toml"]).insecure
