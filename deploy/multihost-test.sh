@@ -9,7 +9,8 @@
 #   W2 10.77.0.3  one worker, whose link is cut in the middle of the run
 # joined by a bridge in a fourth namespace. Two checks:
 #   1. an open bus: the run completes after W2's link goes down, the coordinator reports W2
-#      lost, and front.json is byte-identical to an in-process run (--workers 0) of the seed;
+#      lost, and front.json is byte-identical to an in-process run (--workers 0) of the seed
+#      (`crystalbox run` first refuses that endpoint without --insecure: no TLS, not loopback);
 #   2. mutual TLS + user/password + access control (deploy/make-certs.sh, CRYSTALBOX_BUS_CONFIG):
 #      a worker with the CA's certificate but no password and a worker with another CA's
 #      certificate are refused (never join, still waiting at the end); the credentialed
@@ -100,10 +101,15 @@ for ns in "$ns_w1" "$ns_w2"; do
 done
 log "namespaces up: R 10.77.0.1, W1 10.77.0.2, W2 10.77.0.3 (bridge in $ns_bridge)"
 
-start_worker() {  # start_worker NS LOG [ENV=VALUE ...]: a worker process; prints its pid (= its worker id's pid)
+start_worker() {  # start_worker NS LOG ENDPOINT [ENV=VALUE ...] [-- WORKER OPTIONS ...]: a worker process;
+    # prints its pid (= the pid in its default worker id)
     local ns=$1 logfile=$2 endpoint=$3
     shift 3
-    env "$@" ip netns exec "$ns" "$CRYSTALBOX" worker --connect "$endpoint" --procs 1 >"$logfile" 2>&1 &
+    local environment=()
+    while [ $# -gt 0 ] && [ "$1" != "--" ]; do environment+=("$1"); shift; done
+    if [ $# -gt 0 ]; then shift; fi
+    env ${environment[@]+"${environment[@]}"} ip netns exec "$ns" "$CRYSTALBOX" worker --connect "$endpoint" --procs 1 "$@" \
+        >"$logfile" 2>&1 &
     echo $!
 }
 
@@ -119,9 +125,15 @@ wait_for() {  # wait_for SECONDS DESCRIPTION COMMAND...: poll COMMAND every 0.1 
 
 # ---------------------------------------------------------------- 1. open bus, a link cut mid-run
 endpoint="tcp/10.77.0.1:$PORT"
+# Not loopback and no TLS: refused without --insecure (this network exists only here).
 CRYSTALBOX_BUS_CONFIG= ip netns exec "$ns_r" "$CRYSTALBOX" -v run examples/desync.toml --population $POPULATION \
-    --generations $GENERATIONS --seed "$SEED" --listen "$endpoint" --no-workers --workers 2 --out "$work/open" \
-    >"$work/open.out" 2>"$work/open.err" &
+    --generations $GENERATIONS --seed "$SEED" --listen "$endpoint" --no-workers --workers 2 --out "$work/refused" \
+    >"$work/refused.out" 2>"$work/refused.err" && fail "crystalbox run listened on $endpoint without TLS or --insecure"
+grep -q "refusing to listen on $endpoint without TLS" "$work/refused.err" \
+    || fail "no clear refusal of $endpoint without TLS: $(tail -n 3 "$work/refused.err")"
+CRYSTALBOX_BUS_CONFIG= ip netns exec "$ns_r" "$CRYSTALBOX" -v run examples/desync.toml --population $POPULATION \
+    --generations $GENERATIONS --seed "$SEED" --listen "$endpoint" --insecure --no-workers --workers 2 \
+    --out "$work/open" >"$work/open.out" 2>"$work/open.err" &
 run_pid=$!
 pids+=("$run_pid")
 w1=$(start_worker "$ns_w1" "$work/open-w1.log" "$endpoint" CRYSTALBOX_BUS_CONFIG=)
@@ -137,7 +149,7 @@ log "W2's link is down"
 wait "$run_pid" || fail "the open-bus run failed: $(tail -5 "$work/open.err")"
 grep -q "worker .*-$w2-[0-9a-f]* lost" "$work/open.err" \
     || fail "the coordinator never reported W2 ($w2) lost: the run ended before the cut took effect?"
-grep -q "without TLS" "$work/open.err" || fail "no warning about listening on $endpoint without TLS"
+grep -q "without TLS (--insecure)" "$work/open.err" || fail "no warning about listening on $endpoint without TLS"
 wait "$ref_pid" || fail "the in-process reference run failed: $(tail -5 "$work/ref.out")"
 cmp "$work/open/front.json" "$work/ref/front.json" || fail "front.json differs from the in-process run's"
 log "PASS open bus: W2 lost mid-run, the run completed, front.json identical to --workers 0"
@@ -205,11 +217,14 @@ wait_for 60 "the secure router" grep -q "router listening on $endpoint (mutual T
 # Clients retry at least every 2 s (crystalbox.io.bus.CONNECT_RETRY): give the refused ones
 # a few attempts against the live router before the credentialed worker can end the run.
 sleep 4
-good=$(start_worker "$ns_w1" "$work/secure-good.log" "$endpoint" CRYSTALBOX_BUS_CONFIG="$work/worker.toml")
+# The access rules let the user "worker" serve the worker ids "worker" and "worker.<anything>" only.
+good_id="worker.w1-$$"
+good=$(start_worker "$ns_w1" "$work/secure-good.log" "$endpoint" CRYSTALBOX_BUS_CONFIG="$work/worker.toml" \
+    -- --worker-id "$good_id")
 pids+=("$good")
 log "secure bus: coordinator $run_pid, worker $good (W1); refused candidates $r1 (no password), $r2 (other CA)"
 wait "$run_pid" || fail "the secure run failed: $(tail -5 "$work/secure.err")"
-grep -q "worker .*-$good-[0-9a-f]* joined" "$work/secure.err" || fail "the credentialed worker never joined"
+grep -q "worker $good_id joined" "$work/secure.err" || fail "the credentialed worker never joined"
 for rogue in "$r1" "$r2"; do
     if grep -q "worker .*-$rogue-[0-9a-f]* joined" "$work/secure.err"; then
         fail "worker $rogue joined without valid credentials"

@@ -113,13 +113,24 @@ def _local_evaluations(problem, laws, evaluator: str):
 
 
 def _bus_evaluations(problem, laws, connect: str, namespace: str):
-    """(evaluation, ms of the request that carried it) per law, from the workers at ``connect``."""
+    """(evaluation, ms of the request that carried it) per law, from the workers at ``connect``.
+
+    Only replies on the assigned worker's key from the session holding its token count
+    (:mod:`crystalbox.io.dispatch`); how many others were dropped is said on stderr.
+    """
+    import sys
+
     from ..io.bus import Bus
     from ..io.dispatch import Dispatcher, DispatchSettings
 
     settings = DispatchSettings(batch_size=1)  # one law per request, so its duration is its own
-    with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace, settings=settings) as dispatcher:
+    with Bus.client(connect) as bus, Dispatcher(bus, problem, namespace=namespace, settings=settings,
+                                                endpoint=connect) as dispatcher:
         outcomes = dispatcher.evaluate_outcomes(laws)
+        rejected = dispatcher.rejected_replies
+    if rejected:
+        print(f"crystalbox evaluate: {rejected} repl{'y' if rejected == 1 else 'ies'} rejected: not from the "
+              "worker each law was sent to (another session answered on the bus)", file=sys.stderr)
     for outcome in outcomes:
         yield outcome.evaluation, 1000.0 * outcome.duration
 

@@ -15,17 +15,21 @@ Configuration (measured on Zenoh 1.10; see ``docs/protocol.md``):
 - ``transport/link/rx/max_message_size`` is set explicitly: Zenoh drops a larger
   message *silently*, so callers treat a missing reply as a possible oversize drop;
 - workers set ``transport/link/tx/lease`` to a few seconds, so a frozen worker's
-  liveliness token is withdrawn after that long (a killed one's within milliseconds).
+  liveliness token is withdrawn after that long (a killed one's within milliseconds);
+- routers keep a read-only admin space (``adminspace``), where a dispatcher reads which
+  session holds a worker's token (:meth:`Bus.token_holders`).
 
-Security (``deploy/README.md``) is one switch: a :class:`BusSettings` loaded from a
-small TOML file (:func:`load_bus_settings`), named by the environment variable
+Security (``deploy/README.md``, ``docs/security.md``) is one switch: a :class:`BusSettings`
+loaded from a small TOML file (:func:`load_bus_settings`), named by the environment variable
 :data:`BUS_CONFIG_ENV` or passed explicitly. It turns on any of mutual TLS
 (``transport/link/tls/*``, ``tls/HOST:PORT`` endpoints), user/password authentication
 (``transport/auth/usrpwd/*``) and, on the router, Zenoh access control
-(``access_control``: deny by default; workers may serve the evaluation keys, only
-coordinators may query them). Every key was read from the installed Zenoh 1.10's own
-schema (``zenoh.Config().get_json(key)``), and Zenoh rejects unknown keys and fields when
-they are inserted, so a misspelt key fails at :func:`router_config` / :func:`client_config`.
+(``access_control``: deny by default; each worker identity may serve its own worker ids'
+keys only, only coordinators may query them). A router refuses a non-loopback endpoint
+without TLS unless told ``insecure`` (:func:`check_listen_endpoints`). Every key was
+read from the installed Zenoh 1.10's own schema (``zenoh.Config().get_json(key)``), and
+Zenoh rejects unknown keys and fields when they are inserted, so a misspelt key fails at
+:func:`router_config` / :func:`client_config`.
 """
 
 from __future__ import annotations
@@ -49,8 +53,9 @@ from typing import Any
 
 import zenoh
 
-from ..errors import ConfigError, CrystalboxError
+from ..errors import ConfigError, CrystalboxError, ProtocolError
 from .endpoints import BUS_CONFIG_ENV, DEFAULT_ROUTER_ENDPOINT
+from .keys import check_worker_identity, owned_worker_ids
 
 logger = logging.getLogger(__name__)
 
@@ -58,6 +63,7 @@ DEFAULT_MAX_MESSAGE_SIZE = 16 * 1024 * 1024
 WORKER_LEASE_MS = 2500
 CONNECT_WARNING_PERIOD = 10.0
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 2000, "period_increase_factor": 2}
+ADMIN_SPACE = {"enabled": True, "permissions": {"read": True, "write": False}}
 
 
 class BusConfigError(ConfigError):
@@ -175,30 +181,75 @@ class Subject:
 class AccessControl:
     """The router's access-control roles (deny by default).
 
-    *Workers* may declare queryables and liveliness tokens on ``crystalbox/eval/*`` and
-    ``crystalbox/workers/*``, answer evaluation queries, and fetch problems. *Coordinators*
-    (and analysis services) may do what workers may, and also query evaluation keys,
-    watch worker tokens, serve problems, and publish and receive fronts. Sessions of
-    the router's own process (the embedded router of ``crystalbox run``) are not filtered.
+    *Workers*: every worker **identity** is a subject of its own: each user name of
+    ``workers.usernames`` (a session must then also present one of
+    ``workers.cert_common_names`` when those are listed), or, with no user names, each
+    certificate common name of ``workers.cert_common_names``. An identity owns the worker
+    ids ``<identity>`` and ``<identity>.<anything>`` (:func:`~crystalbox.io.keys.owned_worker_ids`)
+    and may declare queryables and liveliness tokens, be asked and answer on those ids'
+    ``crystalbox/eval/`` and ``crystalbox/workers/`` keys only, and fetch problems.
+    Zenoh checks that a declared key expression is *included* in a rule's, so a worker's
+    ``eval/*`` or ``eval/**`` queryable, or one on another identity's id, is refused by the
+    router (it never receives a query meant for another worker).
+
+    *Coordinators* (and analysis services) may query evaluation keys, watch worker tokens
+    and read which session holds one (the router's admin space, ``@/<router>/router/token/``),
+    serve problems, publish and receive fronts, and serve evaluation keys of any id (the
+    local workers of ``crystalbox run`` log in as the coordinator). Sessions of the
+    router's own process (the embedded router of ``crystalbox run``) are not filtered.
     """
 
     coordinators: Subject
     workers: Subject
 
+    def __post_init__(self) -> None:
+        for identity in self.worker_identities:
+            try:
+                check_worker_identity(identity)
+            except ProtocolError:
+                listed = "worker_usernames" if self.workers.usernames else "worker_cert_common_names"
+                raise BusConfigError(
+                    f"access_control.{listed}: {identity!r} cannot own worker ids: a worker identity is 1-64 of "
+                    "[A-Za-z0-9_-] (no '.': worker ids are <identity> and <identity>.<anything>)") from None
+        for names, what in ((self.workers.usernames, "usernames"),
+                            (self.workers.cert_common_names, "cert_common_names")):
+            both = sorted(set(names) & set(getattr(self.coordinators, what)))
+            if both:
+                raise BusConfigError(f"access_control: {', '.join(map(repr, both))} listed both as coordinator_{what} "
+                                     f"and worker_{what}: a worker identity must not have a coordinator's rights")
+
+    @property
+    def worker_identities(self) -> tuple[str, ...]:
+        """The identities that own worker ids: the worker user names, else the worker certificate names."""
+        return self.workers.usernames or self.workers.cert_common_names
+
+    def worker_subject(self, identity: str) -> Subject:
+        """Who ``identity`` is: that user (with one of the worker certificates, if listed), or that certificate."""
+        if self.workers.usernames:
+            return Subject(cert_common_names=self.workers.cert_common_names, usernames=(identity,))
+        return Subject(cert_common_names=(identity,))
+
     def to_zenoh(self) -> dict[str, Any]:
         """The ``access_control`` section of a Zenoh 1.10 configuration."""
-        return {
-            "enabled": True,
-            "default_permission": "deny",
-            "rules": [dict(rule, permission="allow") for rule in _ACL_RULES],
-            "subjects": [self.workers.to_zenoh("crystalbox-workers"),
-                         self.coordinators.to_zenoh("crystalbox-coordinators")],
-            "policies": [
-                {"id": "workers", "subjects": ["crystalbox-workers"], "rules": list(_WORKER_RULES)},
-                {"id": "coordinators", "subjects": ["crystalbox-coordinators"],
-                 "rules": list(_WORKER_RULES + _COORDINATOR_RULES)},
-            ],
-        }
+        rules = [dict(rule, permission="allow") for rule in _SHARED_RULES]
+        subjects = [self.coordinators.to_zenoh("crystalbox-coordinators")]
+        policies = [{"id": "coordinators", "subjects": ["crystalbox-coordinators"], "rules": list(_COORDINATOR_RULES)}]
+        for identity in self.worker_identities:
+            owned = owned_worker_ids(identity)
+            serves, asked = f"worker {identity} serves its ids", f"worker {identity} is asked on its ids"
+            rules += [
+                {"id": serves, "permission": "allow", "flows": ["ingress"],
+                 "messages": ["declare_queryable", "liveliness_token", "reply"],
+                 "key_exprs": _keys(*(f"eval/{worker}" for worker in owned),
+                                    *(f"workers/{worker}" for worker in owned))},
+                {"id": asked, "permission": "allow", "flows": ["egress"], "messages": ["query"],
+                 "key_exprs": _keys(*(f"eval/{worker}" for worker in owned))},
+            ]
+            subjects.append(self.worker_subject(identity).to_zenoh(f"worker {identity}"))
+            policies.append({"id": f"worker {identity}", "subjects": [f"worker {identity}"],
+                             "rules": [serves, asked, *_WORKER_RULES]})
+        return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+                "policies": policies}
 
 
 def _keys(*suffixes: str) -> list[str]:
@@ -206,22 +257,30 @@ def _keys(*suffixes: str) -> list[str]:
     return [f"**/crystalbox/{suffix}" for suffix in suffixes]
 
 
+# Where the router's admin space says which sessions hold a worker's liveliness token.
+_TOKEN_HOLDERS = "@/*/router/token/**/crystalbox/workers/*"
+
 # Flows are from the router's side: ingress is what a session sends to the router,
 # egress what the router forwards to it. A worker's evaluation queries come *in* from a
 # coordinator and go *out* to the worker; its replies come in from the worker and go out
-# to the coordinator.
-_ACL_RULES: tuple[dict[str, Any], ...] = (
-    {"id": "worker-serves", "flows": ["ingress"], "messages": ["declare_queryable", "liveliness_token", "reply"],
-     "key_exprs": _keys("eval/*", "workers/*")},
-    {"id": "worker-is-asked", "flows": ["egress"], "messages": ["query"], "key_exprs": _keys("eval/*")},
+# to the coordinator. Each worker identity's own "serves" and "is-asked" rules are made
+# by :meth:`AccessControl.to_zenoh`.
+_SHARED_RULES: tuple[dict[str, Any], ...] = (
     {"id": "worker-fetches-problems", "flows": ["ingress"], "messages": ["query"], "key_exprs": _keys("problem/*")},
     {"id": "worker-gets-problems", "flows": ["egress"], "messages": ["reply", "declare_queryable"],
      "key_exprs": _keys("problem/*")},
+    {"id": "coordinator-serves-workers", "flows": ["ingress"],
+     "messages": ["declare_queryable", "liveliness_token", "reply"], "key_exprs": _keys("eval/*", "workers/*")},
+    {"id": "coordinator-is-asked-evaluations", "flows": ["egress"], "messages": ["query"],
+     "key_exprs": _keys("eval/*")},
     {"id": "coordinator-asks", "flows": ["ingress"],
      "messages": ["query", "declare_liveliness_subscriber", "liveliness_query"],
      "key_exprs": _keys("eval/*", "workers/*")},
     {"id": "coordinator-is-answered", "flows": ["egress"],
      "messages": ["reply", "liveliness_token", "declare_queryable"], "key_exprs": _keys("eval/*", "workers/*")},
+    {"id": "coordinator-reads-token-holders", "flows": ["ingress"], "messages": ["query"],
+     "key_exprs": [_TOKEN_HOLDERS]},
+    {"id": "coordinator-gets-token-holders", "flows": ["egress"], "messages": ["reply"], "key_exprs": [_TOKEN_HOLDERS]},
     {"id": "coordinator-serves-problems", "flows": ["ingress"], "messages": ["declare_queryable", "reply"],
      "key_exprs": _keys("problem/*")},
     {"id": "coordinator-is-asked-problems", "flows": ["egress"], "messages": ["query"],
@@ -229,9 +288,8 @@ _ACL_RULES: tuple[dict[str, Any], ...] = (
     {"id": "fronts", "flows": ["ingress", "egress"], "messages": ["query", "reply", "declare_queryable"],
      "key_exprs": _keys("front")},
 )
-_WORKER_RULES = ("worker-serves", "worker-is-asked", "worker-fetches-problems", "worker-gets-problems")
-_COORDINATOR_RULES = ("coordinator-asks", "coordinator-is-answered", "coordinator-serves-problems",
-                      "coordinator-is-asked-problems", "fronts")
+_WORKER_RULES = ("worker-fetches-problems", "worker-gets-problems")
+_COORDINATOR_RULES = tuple(rule["id"] for rule in _SHARED_RULES)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -275,6 +333,16 @@ class BusSettings:
             parts.append("access control")
         return ", ".join(parts) if parts else "no TLS, no authentication"
 
+    @property
+    def worker_identity(self) -> str | None:
+        """The identity a router's access control knows this session's worker ids by: its user name, if any.
+
+        A worker process with credentials takes an id it owns (``<user>`` or
+        ``<user>.<anything>``, :func:`~crystalbox.io.keys.worker_id_of`); with certificate
+        names only, the worker must be given such an id (``--worker-id <CN>.<suffix>``).
+        """
+        return None if self.credentials is None else self.credentials.user
+
     def check_endpoint(self, endpoint: str) -> Endpoint:
         """Parse ``endpoint`` and check that its protocol agrees with :attr:`tls`.
 
@@ -294,6 +362,39 @@ class BusSettings:
 
 
 OPEN_BUS = BusSettings()
+
+
+def check_listen_endpoints(listen: str | Sequence[str], settings: BusSettings, *,
+                           insecure: bool = False) -> list[Endpoint]:
+    """The router endpoints ``listen``, checked before anything is opened.
+
+    Loopback endpoints (``127.0.0.0/8``, ``::1``, ``localhost``) may go without TLS. Any
+    other (``0.0.0.0``, ``::``, an interface address, a host name) needs ``settings.tls``,
+    unless ``insecure``: then it is allowed with a warning, since the traffic is in clear
+    and, without a users file, anyone who reaches the port can join the bus, serve fake
+    results or read the work.
+
+    Raises
+    ------
+    BusConfigError
+        If an endpoint is malformed, its protocol disagrees with ``settings.tls``, or it is
+        a non-loopback endpoint without TLS and ``insecure`` is False.
+    """
+    endpoints = [settings.check_endpoint(endpoint) for endpoint in _endpoints(listen)]
+    for endpoint in endpoints:
+        if settings.tls is not None or endpoint.loopback:
+            continue
+        exposure = "" if settings.users_file else " and anyone who reaches it can join the bus"
+        if not insecure:
+            raise BusConfigError(
+                f"refusing to listen on {endpoint.text} without TLS: it is not a loopback address, the traffic "
+                f"would be in clear{exposure}. Use a TLS bus config (`crystalbox --bus-config "
+                f"deploy/bus/router.toml ...` with tls/{endpoint.host}:{endpoint.port}, see deploy/README.md) "
+                f"or pass `--insecure` (a private network you trust)")
+        logger.warning("router listens on %s without TLS (--insecure): traffic is unencrypted%s; see "
+                       "deploy/README.md (set %s to a bus settings file with [tls])", endpoint.text, exposure,
+                       BUS_CONFIG_ENV)
+    return endpoints
 
 _SECTIONS: dict[str, tuple[str, ...]] = {
     "tls": ("ca", "certificate", "private_key"),
@@ -445,6 +546,9 @@ def router_config(listen: str | Sequence[str], *, max_message_size: int = DEFAUL
     config = _base_config("router", max_message_size, settings)
     config.insert_json5("listen/endpoints", json.dumps(endpoints))
     config.insert_json5("connect/endpoints", "[]")
+    # Read-only admin space: it tells a dispatcher which session holds a worker's token
+    # (:meth:`Bus.token_holders`); with access control only coordinators may read it.
+    config.insert_json5("adminspace", json.dumps(ADMIN_SPACE))
     if settings.users_file is not None:
         config.insert_json5("transport/auth/usrpwd/dictionary_file", json.dumps(str(settings.users_file)))
     if settings.access_control is not None:
@@ -585,11 +689,30 @@ def _payload(zbytes: object) -> bytes | None:
     return None if zbytes is None else zbytes.to_bytes()
 
 
+@dataclass(frozen=True, slots=True)
+class ReplyOrigin:
+    """Where a reply came from: the key expression it was sent on, and the replying session.
+
+    ``session`` is the replier's Zenoh session id (hex) as its Zenoh library states it
+    (``Reply.replier_id``; None if Zenoh gave none). A stock Zenoh library states its
+    own; the router does not check it, so a modified one could state another's.
+    """
+
+    key: str
+    session: str | None
+
+
+def _replier(reply: zenoh.Reply) -> str | None:
+    replier = reply.replier_id
+    return None if replier is None else str(replier.zid)
+
+
 class Bus:
     """One Zenoh session. Open with :meth:`client` or :meth:`router`; close with :meth:`close`."""
 
-    def __init__(self, session: zenoh.Session) -> None:
+    def __init__(self, session: zenoh.Session, *, is_router: bool = False) -> None:
         self._session = session
+        self._is_router = is_router
 
     @classmethod
     def client(cls, connect: str, *, lease_ms: int | None = None,
@@ -623,35 +746,39 @@ class Bus:
 
     @classmethod
     def router(cls, listen: str | Sequence[str] = DEFAULT_ROUTER_ENDPOINT, *,
-               max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE, settings: BusSettings | None = None) -> Bus:
+               max_message_size: int = DEFAULT_MAX_MESSAGE_SIZE, settings: BusSettings | None = None,
+               insecure: bool = False) -> Bus:
         """A router session listening on ``listen`` (no separate zenohd needed); the embedded router too.
 
-        Logs where it listens and with what security, and warns for every non-loopback
-        endpoint without TLS. ``settings`` None reads :func:`bus_settings_from_env`.
+        Every endpoint is checked before anything is opened (:func:`check_listen_endpoints`):
+        a non-loopback endpoint without TLS is refused unless ``insecure`` (then warned
+        about). Logs where it listens and with what security. ``settings`` None reads
+        :func:`bus_settings_from_env`.
 
         Raises
         ------
         BusConfigError
-            If the settings or an endpoint are malformed.
+            If the settings or an endpoint are malformed, or an endpoint is not loopback,
+            has no TLS and ``insecure`` is False.
         BusConnectError
             If Zenoh cannot listen (e.g. the port is taken).
         """
         settings = bus_settings_from_env() if settings is None else settings
         endpoints = _endpoints(listen)
+        check_listen_endpoints(endpoints, settings, insecure=insecure)
         config = router_config(endpoints, max_message_size=max_message_size, settings=settings)
-        for endpoint in endpoints:
-            if settings.tls is None and not parse_endpoint(endpoint).loopback:
-                logger.warning("router listens on %s without TLS: traffic is unencrypted%s; see deploy/README.md "
-                               "(set %s to a bus settings file with [tls])", endpoint,
-                               "" if settings.users_file else " and anyone who reaches it can join the bus",
-                               BUS_CONFIG_ENV)
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:
             raise BusConnectError(f"cannot start a router on {', '.join(endpoints)}: {error}") from error
         logger.info("router listening on %s (%s%s)", ", ".join(endpoints), settings.describe(),
                     f", settings {settings.source}" if settings.source else "")
-        return cls(session)
+        return cls(session, is_router=True)
+
+    @property
+    def session_id(self) -> str:
+        """This session's Zenoh id (hex), as :attr:`ReplyOrigin.session` names repliers."""
+        return str(self._session.zid())
 
     def __enter__(self) -> Bus:
         return self
@@ -709,20 +836,22 @@ class Bus:
 
     # ---------------------------------------------------------------- asking
 
-    def request(self, key: str, payload: bytes, *, on_reply: Callable[[bytes], None],
+    def request(self, key: str, payload: bytes, *, on_reply: Callable[[bytes, ReplyOrigin], None],
                 on_done: Callable[[], None], timeout: float, cancel: Cancel | None = None) -> None:
-        """Send one query; ``on_reply(bytes)`` per reply, then ``on_done()`` exactly once.
+        """Send one query; ``on_reply(bytes, origin)`` per reply, then ``on_done()`` exactly once.
 
         Both run on Zenoh's threads: record and return, never send from them. ``on_done``
         comes after the last reply, on timeout, on cancellation, or at once when nobody
-        serves ``key``. An error reply is logged and not passed on.
+        serves ``key``. An error reply is logged and not passed on. Every session whose
+        queryable matches ``key`` gets the query (wildcard queryables too): ``origin``
+        says on which key and from which session each reply came.
         """
         def on_answer(reply: zenoh.Reply) -> None:
             sample = reply.ok
             if sample is None:
                 logger.debug("error reply on %s: %r", key, _payload(reply.err.payload))
                 return
-            on_reply(sample.payload.to_bytes())
+            on_reply(sample.payload.to_bytes(), ReplyOrigin(key=str(sample.key_expr), session=_replier(reply)))
 
         handler = zenoh.handlers.Callback(on_answer, on_done)
         self._session.get(
@@ -730,6 +859,55 @@ class Bus:
             target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE,
             cancellation_token=None if cancel is None else cancel._token,
         )
+
+    def token_holders(self, key: str, *, on_result: Callable[[frozenset[str] | None], None],
+                      timeout: float = 5.0) -> None:
+        """Ask the router(s) which sessions hold the liveliness token ``key``; ``on_result`` once, on Zenoh's thread.
+
+        The answer is the router's own record (its admin space, ``@/<router>/router/token/<key>``,
+        read-only on every router :func:`router_config` makes): the Zenoh ids of the
+        client and peer sessions that declared the token, as the router saw them
+        connect. Only replies from the router itself count (a session could serve that
+        key too). ``on_result(None)`` when no router says (no admin space, e.g. a zenohd
+        without it; access control forbidding this session to read it; a token behind
+        another router; the token already withdrawn).
+        """
+        routers = [self.session_id] if self._is_router else [str(z) for z in self._session.info.routers_zid()]
+        if not routers:
+            on_result(None)
+            return
+        holders: set[str] = set()
+        answered: list[bool] = []
+        remaining = [len(routers)]
+        lock = threading.Lock()
+
+        def on_answer(reply: zenoh.Reply) -> None:
+            sample = reply.ok
+            if sample is None or _replier(reply) not in routers:
+                return
+            try:
+                listed = json.loads(sample.payload.to_bytes())
+                sessions = [str(z) for z in listed.get("clients", []) + listed.get("peers", [])]
+            except (ValueError, TypeError, AttributeError) as error:  # not the admin space we know
+                logger.debug("token holders of %s: unreadable answer %r: %s", key, sample.payload.to_bytes()[:200],
+                             error)
+                return
+            with lock:
+                answered.append(True)
+                holders.update(sessions)
+
+        def on_done() -> None:
+            with lock:
+                remaining[0] -= 1
+                if remaining[0]:
+                    return
+                result = frozenset(holders) if answered and holders else None
+            on_result(result)
+
+        for router in routers:
+            self._session.get(f"@/{router}/router/token/{key}", zenoh.handlers.Callback(on_answer, on_done),
+                              timeout=float(timeout), target=zenoh.QueryTarget.ALL,
+                              consolidation=zenoh.ConsolidationMode.NONE)
 
     def fetch(self, key: str, *, payload: bytes | None = None, timeout: float) -> list[bytes]:
         """Query ``key`` and wait (at most ``timeout`` seconds) for every reply."""
@@ -745,13 +923,19 @@ class Bus:
 
 
 def run_router(listen: str | Sequence[str] = DEFAULT_ROUTER_ENDPOINT, *, settings: BusSettings | None = None,
-               stop: threading.Event | None = None) -> None:
+               stop: threading.Event | None = None, insecure: bool = False) -> None:
     """Run a standalone router on ``listen`` (one or more endpoints) until SIGTERM/SIGINT or ``stop``.
 
-    ``crystalbox router --listen ENDPOINT [--listen ENDPOINT ...]``; the same
+    ``crystalbox router --listen ENDPOINT [--listen ENDPOINT ...] [--insecure]``; the same
     :meth:`Bus.router` as the embedded router of ``crystalbox run``. Port 0 is not read
     back by Zenoh 1.10's Python API: pick one with :func:`free_tcp_endpoint` instead.
     ``settings`` None reads :func:`bus_settings_from_env`.
+
+    Raises
+    ------
+    BusConfigError
+        Before anything is opened, for a malformed endpoint or a non-loopback one without
+        TLS unless ``insecure`` (:func:`check_listen_endpoints`).
     """
     stop = stop or threading.Event()
     endpoints = _endpoints(listen)
@@ -760,7 +944,7 @@ def run_router(listen: str | Sequence[str] = DEFAULT_ROUTER_ENDPOINT, *, setting
     else:
         previous = {}
     try:
-        with Bus.router(endpoints, settings=settings):
+        with Bus.router(endpoints, settings=settings, insecure=insecure):
             while not stop.wait(timeout=0.5):  # wakes to let signal handlers run
                 pass
         logger.info("router on %s stopped", ", ".join(endpoints))

@@ -15,13 +15,26 @@ How it works (one thread sends; Zenoh callbacks only record into a queue):
 - *Credits*: at most ``credits`` requests in flight per worker, each of at most
   ``batch_size`` candidates, smaller towards the end of a batch so that fast and slow
   workers share the tail; the least busy worker is served first.
+- *Who answers*: every session whose queryable matches ``crystalbox/eval/<id>`` gets the
+  request (a wildcard ``eval/*`` queryable too), and the ``worker`` a reply names is
+  whatever its sender wrote. So a reply is accepted only if it came on the assigned
+  worker's own key (``eval_key(worker)``) and from the session that holds that worker's
+  liveliness token: when a worker joins, the dispatcher asks the router which session
+  that is (:meth:`~crystalbox.io.bus.Bus.token_holders`) and sends it nothing until the
+  router has answered; a token two sessions hold is contested and gets no work. Where
+  no router can say (a zenohd without admin space), a reply is accepted only when one
+  session alone answered the request. Other replies are dropped with a warning and
+  counted (:attr:`Dispatcher.rejected_replies`); they resolve nothing. ``docs/security.md``
+  says what this guarantees on an open bus and what only access control does.
 - *Faults*: when a worker's token disappears its in-flight requests are cancelled (one
   Zenoh cancellation token per worker) and their tasks re-dispatched at once; a request
   that ends without a valid reply (timeout, error reply, invalid reply, or a reply Zenoh
   dropped for exceeding ``max_message_size``) is re-dispatched too, and that worker
   backs off briefly. Results are accepted once per task id; late and duplicate replies
   are ignored. A task that failed ``max_attempts`` times raises :class:`DispatchError`.
-- *No worker*: a warning is logged every ``idle_warning`` seconds instead of a silent hang.
+- *No worker*: a warning is logged every ``idle_warning`` seconds instead of a silent hang,
+  naming the router endpoint when the dispatcher was told it; with ``worker_wait`` set,
+  :class:`NoWorkers` is raised once no worker has been connected for that long.
 - *Events*: ``on_event`` receives a :class:`WorkerEvent` for each worker joining, leaving,
   lost with requests in flight, and each request re-dispatched (the coordinator logs them
   to ``/worker``). Liveliness changes are stamped when Zenoh reports them and handed over
@@ -45,11 +58,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from .bus import Bus, Cancel, Declaration
+from .bus import Bus, Cancel, Declaration, ReplyOrigin
 from ..errors import CrystalboxError, ProtocolError
 from ..evaluation import Evaluation
 from ..expression import ControlLaw
-from .keys import eval_key, problem_key, worker_from_token_key, workers_selector
+from .keys import eval_key, problem_key, worker_from_token_key, worker_token_key, workers_selector
 from ..problem import Problem
 from .protocol import (
     Candidate,
@@ -68,12 +81,23 @@ class DispatchError(CrystalboxError):
     """A batch cannot be completed: a task failed too often, or the deadline passed."""
 
 
+class NoWorkers(DispatchError):
+    """No worker was connected for ``DispatchSettings.worker_wait`` seconds while evaluations waited.
+
+    The batch is abandoned (nothing is left in flight) and the dispatcher stays usable: a
+    later :meth:`Dispatcher.evaluate` starts afresh once workers are back.
+    """
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class DispatchSettings:
     """How work is cut and how long to wait.
 
     ``request_timeout`` bounds one request (seconds); ``idle_warning`` is the period of
-    the "no worker connected" message; ``max_reply_bytes`` is checked before decoding.
+    the "no worker connected" message; ``max_reply_bytes`` is checked before decoding;
+    ``worker_wait`` (seconds, None: wait for ever) is how long evaluations may wait with
+    no worker connected before :class:`NoWorkers` is raised; ``holder_timeout`` bounds the
+    question to the router of which session holds a joining worker's token.
     """
 
     batch_size: int = 4
@@ -82,14 +106,18 @@ class DispatchSettings:
     idle_warning: float = 5.0
     max_attempts: int = 5
     max_reply_bytes: int = 4 * 1024 * 1024
+    worker_wait: float | None = None
+    holder_timeout: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "credits", "max_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DispatchSettings.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("request_timeout", "idle_warning"):
+        for name in ("request_timeout", "idle_warning", "holder_timeout"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DispatchSettings.{name} must be > 0, got {getattr(self, name)}")
+        if self.worker_wait is not None and not self.worker_wait > 0:
+            raise ValueError(f"DispatchSettings.worker_wait must be > 0 s or None, got {self.worker_wait}")
 
 
 class WorkerEventKind(enum.StrEnum):
@@ -134,6 +162,12 @@ class _Worker:
     inflight: set[int] = field(default_factory=set)
     failures: int = 0
     cooldown_until: float = 0.0
+    # Which session holds its token, as the router says: unknown until ``checked``; None
+    # after the check when no router could say; ``contested`` when several sessions do.
+    checked: bool = False
+    session: str | None = None
+    contested: bool = False
+    recheck_at: float = 0.0
 
 
 @dataclass(slots=True)
@@ -141,8 +175,13 @@ class _Request:
     worker: str
     task_ids: tuple[int, ...]
     sent_at: float
+    session: str | None  # the session that holds the worker's token, when the router said
     answered: bool = False
     released: bool = False  # its tasks were already handed back (worker lost)
+    # For a worker whose session is unknown: the sessions that answered on its key, and
+    # the first valid result, accepted when the request completes if one session alone answered.
+    repliers: set[str | None] = field(default_factory=set)
+    held: EvaluationResult | None = None
 
 
 @dataclass(slots=True)
@@ -173,12 +212,16 @@ class Dispatcher:
     on_event
         Called with each :class:`WorkerEvent`, on the dispatching thread (the thread in
         :meth:`evaluate`; events that happen between batches are delivered at the next).
+    endpoint
+        The router's endpoint as workers connect to it, for the "no worker connected"
+        message (``crystalbox worker --connect <endpoint>``); None when unknown.
     """
 
     def __init__(self, bus: Bus, problem: Problem, *, namespace: str = "",
                  settings: DispatchSettings = DispatchSettings(),
                  on_send: Callable[[str, int], None] | None = None,
-                 on_event: Callable[[WorkerEvent], None] | None = None) -> None:
+                 on_event: Callable[[WorkerEvent], None] | None = None,
+                 endpoint: str | None = None) -> None:
         self.problem = problem
         self.problem_hash = problem_hash(problem)
         self.settings = settings
@@ -186,6 +229,10 @@ class Dispatcher:
         self._namespace = namespace
         self._on_send = on_send
         self._on_event = on_event
+        self._endpoint = endpoint
+        self._workerless_since = time.monotonic()  # no worker is connected yet
+        self._rejected = 0
+        self._warned_repliers: set[str | None] = set()
         self._events: queue.Queue = queue.Queue()
         self._live: set[str] = set()
         self._live_changed = threading.Condition()
@@ -214,6 +261,10 @@ class Dispatcher:
         """Withdraw the problem and the watcher and cancel whatever is still in flight."""
         for declaration in self._declarations:
             declaration.close()
+        if self._declarations and self._rejected:
+            logger.warning("problem %s: %d repl%s rejected over the dispatcher's life (not from the assigned "
+                           "worker's key and session)", self.problem_hash[:12], self._rejected,
+                           "y" if self._rejected == 1 else "ies")
         self._declarations = []
         for worker in self._workers.values():
             worker.cancel.cancel()
@@ -229,7 +280,7 @@ class Dispatcher:
         with self._live_changed:
             self._live.add(worker)
             self._live_changed.notify_all()
-        self._events.put(("join", worker, time.time_ns()))
+        self._events.put(("join", worker, time.time_ns(), time.monotonic()))
 
     def _left(self, key: str) -> None:
         try:
@@ -239,7 +290,7 @@ class Dispatcher:
         with self._live_changed:
             self._live.discard(worker)
             self._live_changed.notify_all()
-        self._events.put(("leave", worker, time.time_ns()))
+        self._events.put(("leave", worker, time.time_ns(), time.monotonic()))
 
     # ------------------------------------------------------------ public
 
@@ -247,6 +298,19 @@ class Dispatcher:
         """The workers whose liveliness tokens are present now."""
         with self._live_changed:
             return frozenset(self._live)
+
+    @property
+    def rejected_replies(self) -> int:
+        """How many replies were dropped for not coming from the assigned worker's key and session."""
+        return self._rejected
+
+    def worker_session(self, worker: str) -> str | None:
+        """The Zenoh session id the router says holds ``worker``'s token (None: unknown, not yet, or contested).
+
+        As the dispatching thread last learnt it (events between batches arrive at the next).
+        """
+        state = self._workers.get(worker)
+        return None if state is None or state.contested else state.session
 
     def wait_for_workers(self, count: int, timeout: float) -> bool:
         """Wait until at least ``count`` workers are live; False if ``timeout`` s pass first."""
@@ -262,6 +326,9 @@ class Dispatcher:
 
         Raises
         ------
+        NoWorkers
+            If no worker has been connected for ``settings.worker_wait`` seconds while
+            evaluations were waiting.
         DispatchError
             If ``timeout`` seconds pass, or a task fails ``max_attempts`` times.
         """
@@ -281,7 +348,9 @@ class Dispatcher:
         self._pending = collections.deque(self._tasks)
         self._outcomes: dict[int, Outcome] = {}
         next_warning = started + self.settings.idle_warning
+        worker_wait = self.settings.worker_wait
         try:
+            self._drain()  # joins and leaves since the last batch, before anything is judged
             while len(self._outcomes) < len(self._tasks):
                 self._assign()
                 now = time.monotonic()
@@ -289,30 +358,33 @@ class Dispatcher:
                     raise DispatchError(f"{len(self._tasks) - len(self._outcomes)} of {len(self._tasks)} "
                                         f"evaluations still missing after {timeout} s")
                 if self._pending and not self._workers:
+                    waited = now - self._workerless_since
+                    if worker_wait is not None and waited >= worker_wait:
+                        raise NoWorkers(f"no worker connected for {waited:.1f} s (worker_wait {worker_wait:g} s): "
+                                        f"{len(self._pending)} of {len(self._tasks)} evaluations were waiting; "
+                                        f"{self._start_hint()}")
                     if now >= next_warning:
-                        logger.warning("no worker connected (namespace %r): %d evaluations waiting; start one "
-                                       "with `crystalbox worker --connect <router endpoint>`",
-                                       self._namespace, len(self._pending))
+                        logger.warning("no worker connected for %.0f s (namespace %r): %d evaluations waiting; %s",
+                                       waited, self._namespace, len(self._pending), self._start_hint())
                         next_warning = now + self.settings.idle_warning
                 elif self._workers:
                     next_warning = now + self.settings.idle_warning
+                self._recheck_contested(now)
                 wait = min(next_warning - now, 1.0)
                 cooling = [w.cooldown_until for w in self._workers.values() if w.cooldown_until > now]
                 if self._pending and cooling:
                     wait = min(wait, min(cooling) - now)
                 if deadline is not None:
                     wait = min(wait, deadline - now)
+                if worker_wait is not None and self._pending and not self._workers:
+                    wait = min(wait, self._workerless_since + worker_wait - now)
                 try:
                     event = self._events.get(timeout=max(wait, 0.001))
                 except queue.Empty:
                     self._expire_overdue()
                     continue
                 self._handle(event)
-                while True:  # drain what is already there before sending again
-                    try:
-                        self._handle(self._events.get_nowait())
-                    except queue.Empty:
-                        break
+                self._drain()  # what is already there, before sending again
             ordered: list[Outcome] = [None] * len(laws)  # type: ignore[list-item]
             for task_id, outcome in self._outcomes.items():
                 ordered[self._tasks[task_id].index] = outcome
@@ -321,16 +393,29 @@ class Dispatcher:
             self._tasks = {}
             self._pending = collections.deque()
 
+    def _drain(self) -> None:
+        while True:
+            try:
+                self._handle(self._events.get_nowait())
+            except queue.Empty:
+                return
+
     def _handle(self, event: tuple) -> None:
         kind = event[0]
         if kind == "join":
             self._on_join(event[1], event[2])
         elif kind == "leave":
-            self._on_leave(event[1], event[2])
+            self._on_leave(event[1], event[2], event[3])
+        elif kind == "holders":
+            self._on_holders(event[1], event[2], event[3])
         elif kind == "reply":
-            self._on_reply(event[1], event[2])
+            self._on_reply(event[1], event[2], event[3])
         else:
             self._on_done(event[1])
+
+    def _start_hint(self) -> str:
+        namespace = f" --namespace {self._namespace}" if self._namespace else ""
+        return f"start one with `crystalbox worker --connect {self._endpoint or '<router endpoint>'}{namespace}`"
 
     def _emit(self, kind: WorkerEventKind, worker: str, at: int | None = None, *, task_ids: Sequence[int] = (),
               request_ids: Sequence[int] = (), reason: str | None = None) -> None:
@@ -341,14 +426,53 @@ class Dispatcher:
 
     def _on_join(self, worker: str, at: int) -> None:
         if worker not in self._workers:
-            self._workers[worker] = _Worker()
+            state = self._workers[worker] = _Worker()
             logger.info("worker %s joined (%d live)", worker, len(self._workers))
             self._emit(WorkerEventKind.JOIN, worker, at)
+            self._ask_holders(worker, state)
 
-    def _on_leave(self, worker: str, at: int) -> None:
+    def _ask_holders(self, worker: str, state: _Worker) -> None:
+        """Ask the router which session holds ``worker``'s token; the answer arrives as a "holders" event."""
+        events = self._events
+        try:
+            self._bus.token_holders(worker_token_key(worker, self._namespace),
+                                    on_result=lambda holders: events.put(("holders", worker, state, holders)),
+                                    timeout=self.settings.holder_timeout)
+        except Exception as error:  # Zenoh refused to ask: as if no router could say
+            logger.debug("asking who holds worker %s's token failed: %s", worker, error)
+            events.put(("holders", worker, state, None))
+
+    def _on_holders(self, worker: str, state: _Worker, holders: frozenset[str] | None) -> None:
+        if self._workers.get(worker) is not state:
+            return  # it left (and maybe came back: that join asked again)
+        state.checked = True
+        state.contested = holders is not None and len(holders) > 1
+        if state.contested:
+            state.session = None
+            state.recheck_at = time.monotonic() + self.settings.idle_warning
+            logger.warning("worker %s: %d sessions hold its liveliness token (%s): another session claims its id; "
+                           "sending it nothing until one alone holds it", worker, len(holders),
+                           ", ".join(sorted(holders)))
+            return
+        state.session = None if holders is None else next(iter(holders))
+        if holders is None:
+            logger.info("worker %s: no router says which session holds its token (no readable admin space): its "
+                        "replies count only when one session alone answers", worker)
+        else:
+            logger.debug("worker %s is session %s", worker, state.session)
+
+    def _recheck_contested(self, now: float) -> None:
+        for worker, state in self._workers.items():
+            if state.contested and state.recheck_at <= now:
+                state.recheck_at = now + self.settings.idle_warning
+                self._ask_holders(worker, state)
+
+    def _on_leave(self, worker: str, at: int, monotonic_at: float) -> None:
         state = self._workers.pop(worker, None)
         if state is None:
             return
+        if not self._workers:
+            self._workerless_since = monotonic_at
         state.cancel.cancel()
         handed_back: list[int] = []
         for request_id in sorted(state.inflight):
@@ -382,11 +506,32 @@ class Dispatcher:
             requeued.append(task_id)
         return requeued
 
-    def _on_reply(self, request_id: int, payload: bytes) -> None:
+    def _reject(self, request_id: int, request: _Request, origin: ReplyOrigin | None, why: str) -> None:
+        self._rejected += 1
+        replier = None if origin is None else origin.session
+        first = replier not in self._warned_repliers
+        self._warned_repliers.add(replier)
+        logger.log(logging.WARNING if first else logging.DEBUG,
+                   "rejected a reply to request %d for worker %s: %s (%d rejected so far%s)", request_id,
+                   request.worker, why, self._rejected, "; further ones from this session are logged at debug level"
+                   if first else "")
+
+    def _on_reply(self, request_id: int, payload: bytes, origin: ReplyOrigin) -> None:
         request = self._requests.get(request_id)
         if request is None:
             logger.debug("ignoring a late reply to request %d", request_id)
             return
+        expected = eval_key(request.worker, self._namespace)
+        if origin.key != expected:
+            self._reject(request_id, request, origin, f"sent on {origin.key!r:.160}, not on the worker's key "
+                         f"{expected!r} (from session {origin.session})")
+            return
+        bound = request.session
+        if bound is not None and origin.session != bound:
+            self._reject(request_id, request, origin, f"from session {origin.session}, not {bound} that holds the "
+                         "worker's liveliness token")
+            return
+        request.repliers.add(origin.session)
         try:
             message = decode_message(payload, max_bytes=self.settings.max_reply_bytes,
                                      expect=(EvaluationResult, ErrorReply))
@@ -394,12 +539,17 @@ class Dispatcher:
                 logger.warning("worker %s refused request %d: %s: %s", request.worker, request_id,
                                message.code.value, message.message)
                 return
-            self._accept(request_id, request, message)
+            self._check_result(request_id, request, message)
         except ProtocolError as error:
             logger.warning("ignoring an invalid reply from worker %s to request %d: %s",
                            request.worker, request_id, error)
+            return
+        if bound is not None:
+            self._accept(request, message)
+        elif request.held is None:
+            request.held = message  # judged when the request completes: who else answered?
 
-    def _accept(self, request_id: int, request: _Request, result: EvaluationResult) -> None:
+    def _check_result(self, request_id: int, request: _Request, result: EvaluationResult) -> None:
         if result.request_id != request_id or result.problem_hash != self.problem_hash:
             raise ProtocolError(f"reply is for request {result.request_id} of problem {result.problem_hash[:12]}")
         if result.worker != request.worker:
@@ -411,18 +561,28 @@ class Dispatcher:
         for item in result.results:
             if len(item.costs) != n_costs or len(item.omega) != size or len(item.amplitude) != size:
                 raise ProtocolError(f"task {item.task_id}: wrong number of costs, frequencies or amplitudes")
+
+    def _accept(self, request: _Request, result: EvaluationResult) -> None:
         request.answered = True
         for item in result.results:
             task = self._tasks.get(item.task_id)
             if task is None or item.task_id in self._outcomes:
                 continue  # a duplicate, or a task of an earlier batch
+            # The worker it was sent to, not the name the reply gives itself (checked equal anyway).
             self._outcomes[item.task_id] = Outcome(
-                evaluation=item.evaluation(task.law), worker=result.worker, duration=result.duration)
+                evaluation=item.evaluation(task.law), worker=request.worker, duration=result.duration)
 
     def _on_done(self, request_id: int) -> None:
         request = self._requests.pop(request_id, None)
         if request is None:
             return
+        if request.held is not None:
+            if len(request.repliers) == 1:
+                self._accept(request, request.held)
+            else:
+                self._reject(request_id, request, None, f"{len(request.repliers)} sessions answered on the worker's "
+                             f"key ({', '.join(sorted(map(str, request.repliers)))}) and no router says which "
+                             "holds its token")
         state = self._workers.get(request.worker)
         if state is not None:
             state.inflight.discard(request_id)
@@ -454,7 +614,8 @@ class Dispatcher:
         now = time.monotonic()
         while self._pending:
             ready = [name for name, w in self._workers.items()
-                     if len(w.inflight) < self.settings.credits and w.cooldown_until <= now]
+                     if w.checked and not w.contested and len(w.inflight) < self.settings.credits
+                     and w.cooldown_until <= now]
             if not ready:
                 return
             ready.sort()
@@ -462,7 +623,8 @@ class Dispatcher:
             offset = self._rotation % len(ready)
             ready = ready[offset:] + ready[:offset]
             worker = min(ready, key=lambda name: len(self._workers[name].inflight))
-            share = math.ceil(len(self._pending) / (len(self._workers) * self.settings.credits))
+            usable = sum(1 for w in self._workers.values() if w.checked and not w.contested)
+            share = math.ceil(len(self._pending) / (usable * self.settings.credits))
             count = max(1, min(self.settings.batch_size, share))
             task_ids = tuple(self._pending.popleft() for _ in range(min(count, len(self._pending))))
             self._send(worker, task_ids)
@@ -479,13 +641,14 @@ class Dispatcher:
             candidates=tuple(Candidate.of(task_id, self._tasks[task_id].law) for task_id in task_ids),
         )
         state = self._workers[worker]
-        self._requests[request_id] = _Request(worker=worker, task_ids=task_ids, sent_at=time.monotonic())
+        self._requests[request_id] = _Request(worker=worker, task_ids=task_ids, sent_at=time.monotonic(),
+                                              session=state.session)
         state.inflight.add(request_id)
         events = self._events
         try:
             self._bus.request(
                 eval_key(worker, self._namespace), request.to_bytes(),
-                on_reply=lambda payload: events.put(("reply", request_id, payload)),
+                on_reply=lambda payload, origin: events.put(("reply", request_id, payload, origin)),
                 on_done=lambda: events.put(("done", request_id)),
                 timeout=self.settings.request_timeout, cancel=state.cancel,
             )
@@ -514,12 +677,14 @@ class DispatchedEvaluator:
     namespace
         Key prefix shared with the workers.
     settings
-        Batching, credits, timeouts of each dispatcher.
+        Batching, credits, timeouts of each dispatcher; ``settings.worker_wait`` makes an
+        evaluation with no worker connected for that long raise :class:`NoWorkers`.
     timeout
         The deadline of one :meth:`evaluate` call when it gives none (None: no deadline;
         with no worker the dispatcher then waits, warning every ``settings.idle_warning`` s).
-    on_send, on_event
-        Handed to each dispatcher (see :class:`Dispatcher`).
+    on_send, on_event, endpoint
+        Handed to each dispatcher (see :class:`Dispatcher`); ``endpoint`` is the router's,
+        named in the "no worker connected" message.
     open_problems
         How many problems' dispatchers stay open; the least recently used one is closed
         beyond that.
@@ -527,7 +692,8 @@ class DispatchedEvaluator:
 
     def __init__(self, bus: Bus, *, namespace: str = "", settings: DispatchSettings = DispatchSettings(),
                  timeout: float | None = None, on_send: Callable[[str, int], None] | None = None,
-                 on_event: Callable[[WorkerEvent], None] | None = None, open_problems: int = 4) -> None:
+                 on_event: Callable[[WorkerEvent], None] | None = None, open_problems: int = 4,
+                 endpoint: str | None = None) -> None:
         if timeout is not None and not timeout > 0:
             raise ValueError(f"timeout must be > 0 s or None, got {timeout}")
         if open_problems < 1:
@@ -539,7 +705,9 @@ class DispatchedEvaluator:
         self._timeout = timeout
         self._on_send = on_send
         self._on_event = on_event
+        self._endpoint = endpoint
         self._dispatchers: collections.OrderedDict[str, Dispatcher] = collections.OrderedDict()
+        self._rejected_closed = 0  # rejected replies of the dispatchers closed so far
 
     def __enter__(self) -> DispatchedEvaluator:
         return self
@@ -555,11 +723,17 @@ class DispatchedEvaluator:
             return self._dispatchers[key]
         while len(self._dispatchers) >= self._open_problems:
             _, oldest = self._dispatchers.popitem(last=False)
+            self._rejected_closed += oldest.rejected_replies
             oldest.close()
         dispatcher = self._dispatchers[key] = Dispatcher(self._bus, problem, namespace=self._namespace,
                                                          settings=self._settings, on_send=self._on_send,
-                                                         on_event=self._on_event)
+                                                         on_event=self._on_event, endpoint=self._endpoint)
         return dispatcher
+
+    @property
+    def rejected_replies(self) -> int:
+        """Replies rejected by every dispatcher so far (:attr:`Dispatcher.rejected_replies`)."""
+        return self._rejected_closed + sum(d.rejected_replies for d in self._dispatchers.values())
 
     def evaluate(self, problem: Problem, laws: Sequence[ControlLaw], *,
                  timeout: float | None = None) -> list[Evaluation]:
@@ -567,6 +741,8 @@ class DispatchedEvaluator:
 
         Raises
         ------
+        NoWorkers
+            If no worker has been connected for ``settings.worker_wait`` seconds.
         DispatchError
             If the deadline (``timeout``, else the evaluator's) passes, or a task keeps failing.
         """
@@ -576,4 +752,5 @@ class DispatchedEvaluator:
         """Close every dispatcher (withdraw the problems, cancel what is in flight)."""
         dispatchers, self._dispatchers = self._dispatchers, collections.OrderedDict()
         for dispatcher in dispatchers.values():
+            self._rejected_closed += dispatcher.rejected_replies
             dispatcher.close()

@@ -13,6 +13,12 @@ deployments share one router without seeing each other's workers.
 ``crystalbox/front``
     Where final fronts are pushed (a :class:`~crystalbox.io.protocol.FrontPublication` as a
     query payload); each receiver (the analysis service) serves it and answers with a receipt.
+
+Worker ids and bus identities: on a router with access control every authenticated worker
+*identity* (its user name, or its certificate's common name) owns the worker ids
+``<identity>`` and ``<identity>.<anything>`` and may serve those ids' keys only
+(:func:`owned_worker_ids`, :func:`worker_id_of`); ``.`` is the separator, so an identity
+has none.
 """
 
 from __future__ import annotations
@@ -23,6 +29,10 @@ from ..errors import ProtocolError
 
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.-]{1,128}$")
 _HASH = re.compile(r"^[0-9a-f]{64}$")
+_IDENTITY = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+#: Between a worker identity and the rest of a worker id: ``node7.host-1234-a1b2c3``.
+IDENTITY_SEPARATOR = "."
 
 
 def _check(value: str, what: str) -> str:
@@ -49,6 +59,38 @@ def check_namespace(namespace: str) -> str:
 def check_worker_id(worker: str) -> str:
     """A worker id: one key segment of [A-Za-z0-9_.-]."""
     return _check(worker, "a worker id")
+
+
+def check_worker_identity(identity: str) -> str:
+    """A worker identity (a user name or certificate name that owns worker ids): 1-64 of [A-Za-z0-9_-].
+
+    No ``.``: it separates the identity from the rest of an id, so that no identity's ids
+    are another's (``node7`` and ``node7.a`` would both own ``node7.a.x``).
+    """
+    if not isinstance(identity, str) or not _IDENTITY.fullmatch(identity):
+        raise ProtocolError(f"a worker identity must be 1-64 characters from [A-Za-z0-9_-] (no '.'), "
+                            f"got {identity!r:.80}")
+    return identity
+
+
+def worker_id_of(identity: str, local_id: str) -> str:
+    """The worker id ``<identity>.<local_id>``: one of the ids ``identity`` owns."""
+    return check_worker_id(f"{check_worker_identity(identity)}{IDENTITY_SEPARATOR}{local_id}")
+
+
+def is_owned_by(worker: str, identity: str) -> bool:
+    """True if ``identity`` owns worker id ``worker`` (it is ``<identity>`` or ``<identity>.…``)."""
+    return worker == identity or worker.startswith(identity + IDENTITY_SEPARATOR)
+
+
+def owned_worker_ids(identity: str) -> tuple[str, str]:
+    """The worker ids ``identity`` owns, as key-expression chunks: ``<identity>``, ``<identity>.$*``.
+
+    ``$*`` matches any characters within one chunk, so the second stands for every
+    ``<identity>.<anything>`` and for nothing of another identity.
+    """
+    check_worker_identity(identity)
+    return identity, f"{identity}{IDENTITY_SEPARATOR}$*"
 
 
 def check_problem_hash(problem_hash: str) -> str:

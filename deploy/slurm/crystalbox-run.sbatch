@@ -9,6 +9,8 @@
 # of the submit directory), CRYSTALBOX_BUS_CONFIG (bus settings: with [tls], the endpoint
 # is tls/; workers then need their own settings file, CRYSTALBOX_WORKER_BUS_CONFIG),
 # PORT (default 7447 + job id mod 1000, so that jobs sharing a node do not collide).
+# Without [tls] the router would listen on the cluster network in clear, which crystalbox
+# refuses: set CRYSTALBOX_INSECURE=1 to allow it (--insecure) on a network you trust.
 #SBATCH --job-name=crystalbox
 #SBATCH --cpus-per-task=1
 #SBATCH --time=04:00:00
@@ -28,13 +30,22 @@ if [ -n "${CRYSTALBOX_BUS_CONFIG:-}" ] && grep -q '^\[tls\]' "$CRYSTALBOX_BUS_CO
     protocol=tls
 fi
 endpoint="$protocol/$address:$port"
+insecure=()
+if [ "$protocol" = tcp ]; then
+    if [ "${CRYSTALBOX_INSECURE:-}" != 1 ]; then
+        echo "crystalbox: refusing an open bus on $endpoint: set CRYSTALBOX_BUS_CONFIG to a bus settings file" \
+             "with [tls] (deploy/bus/router.toml, deploy/README.md), or CRYSTALBOX_INSECURE=1 on a network you trust" >&2
+        exit 2
+    fi
+    insecure=(--insecure)
+fi
 workers=${SLURM_NTASKS:?run under sbatch with --ntasks or --ntasks-per-node}
 out=${OUT:-runs/$(basename "$config" .toml)-$SLURM_JOB_ID}
 echo "crystalbox: router and coordinator on $head ($endpoint), $workers workers on $SLURM_JOB_NUM_NODES node(s)"
 
 # This batch script runs on the first node: the coordinator hosts the router there and
 # waits (up to 60 s) for $workers workers before the first generation.
-"$crystalbox" -v run "$config" --listen "$endpoint" --no-workers --workers "$workers" --out "$out" "$@" &
+"$crystalbox" -v run "$config" --listen "$endpoint" ${insecure[@]+"${insecure[@]}"} --no-workers --workers "$workers" --out "$out" "$@" &
 coordinator=$!
 
 # One single-threaded worker per allocated core; they wait for the router if it is not

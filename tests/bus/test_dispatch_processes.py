@@ -11,7 +11,7 @@ import pytest
 
 from crystalbox.corpus import random_laws
 from crystalbox.evaluator import Evaluator, evaluate_pairs
-from crystalbox.io.dispatch import DispatchedEvaluator, DispatchError, Dispatcher, DispatchSettings
+from crystalbox.io.dispatch import DispatchedEvaluator, DispatchError, Dispatcher, DispatchSettings, NoWorkers
 from crystalbox.problem import ConstantFit, ConstantOptimizer
 from workers import LocalEvaluator
 from workers.fast import FastEvaluator
@@ -153,3 +153,40 @@ def test_the_dispatched_evaluator_gives_up_at_its_deadline(short_problem, laws, 
             dispatched.evaluate(short_problem, laws[:3], timeout=0.2)
     with pytest.raises(ValueError, match="timeout"):
         DispatchedEvaluator(bus, timeout=0.0)
+
+
+def test_every_worker_dead_mid_batch_fails_after_worker_wait_naming_the_endpoint(short_problem, laws, router, bus,
+                                                                                spawn_worker, same, log_event):
+    # Issue 15, item 13 (the dispatcher's side): the run used to wait for ever, warning
+    # "start one with `crystalbox worker --connect <router endpoint>`" without the endpoint.
+    from workers.service import noop_evaluator
+
+    doomed = spawn_worker("w-doomed", evaluator="sleep")  # 50 ms a law: the batch is in flight when it dies
+    killed = threading.Event()
+
+    def on_send(worker: str, _count: int) -> None:
+        if worker == "w-doomed" and not killed.is_set():
+            os.kill(doomed.process.pid, signal.SIGKILL)
+            killed.set()
+
+    settings = DispatchSettings(batch_size=2, idle_warning=0.2, worker_wait=1.0)
+    with log_event("crystalbox.io.dispatch", "no worker connected") as idle, \
+            DispatchedEvaluator(bus, settings=settings, on_send=on_send, endpoint=router) as dispatched:
+        dispatcher = dispatched.dispatcher(short_problem)
+        assert dispatcher.wait_for_workers(1, timeout=WORKER_START_TIMEOUT), "the worker did not come up"
+        with pytest.raises(NoWorkers, match=r"no worker connected for 1\.\d s \(worker_wait 1 s\): (\d+) of 40 "
+                           r"evaluations were waiting; start one with `crystalbox worker --connect "
+                           + router.replace(".", r"\.") + "`") as caught:
+            dispatched.evaluate(short_problem, laws[:40])
+        assert killed.is_set() and doomed.process.wait(timeout=10) == -signal.SIGKILL
+        assert isinstance(caught.value, DispatchError)  # callers that catch DispatchError catch it too
+        assert idle.messages and all(f"crystalbox worker --connect {router}`" in m for m in idle.messages)
+
+        # Cleanly: nothing is left in flight, and the same dispatcher serves the next worker.
+        spawn_worker("w-next", evaluator="noop")
+        assert dispatcher.wait_for(lambda live: live == {"w-next"}, timeout=WORKER_START_TIMEOUT)
+        outcomes = dispatcher.evaluate_outcomes(laws[:40], timeout=BATCH_TIMEOUT)
+    assert {o.worker for o in outcomes} == {"w-next"}
+    assert all(same(o.evaluation, e) for o, e in zip(outcomes, noop_evaluator(short_problem)(laws[:40]), strict=True))
+    with pytest.raises(ValueError, match="worker_wait"):
+        DispatchSettings(worker_wait=0.0)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import shutil
 import subprocess
-import sys
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -31,7 +30,7 @@ from crystalbox.io.bus import (
 )
 from crystalbox.corpus import random_laws
 from crystalbox.io.dispatch import Dispatcher
-from crystalbox.io.keys import eval_key, workers_selector
+from crystalbox.io.keys import eval_key, worker_token_key, workers_selector
 from crystalbox.io.processes import start_crystalbox, stop_processes
 from crystalbox.io.protocol import Candidate, EvaluationRequest, EvaluationResult, decode_message, problem_hash
 
@@ -160,6 +159,15 @@ def test_settings_file_errors_name_the_key(tmp_path: Path, users_file: Path) -> 
     with pytest.raises(BusConfigError, match="needs cert_common_names or usernames"):
         load_bus_settings(write_settings(tmp_path / "g.toml", auth={"users_file": str(users_file)},
                                          access_control={"worker_usernames": ["w"]}))
+    # A worker identity owns the ids <identity> and <identity>.*: no '.', and never a coordinator's name too.
+    with pytest.raises(BusConfigError, match=r"worker_usernames: 'node.7' cannot own worker ids"):
+        load_bus_settings(write_settings(tmp_path / "i.toml", auth={"users_file": str(users_file)},
+                                         access_control={"worker_usernames": ["node.7"],
+                                                         "coordinator_usernames": ["c"]}))
+    with pytest.raises(BusConfigError, match=r"'boss' listed both as coordinator_usernames and worker_usernames"):
+        load_bus_settings(write_settings(tmp_path / "j.toml", auth={"users_file": str(users_file)},
+                                         access_control={"worker_usernames": ["w", "boss"],
+                                                         "coordinator_usernames": ["boss"]}))
     (tmp_path / "h.toml").write_text("[auth\nuser = 1\n")
     with pytest.raises(BusConfigError, match="h.toml"):
         load_bus_settings(tmp_path / "h.toml")
@@ -169,6 +177,18 @@ def test_settings_file_errors_name_the_key(tmp_path: Path, users_file: Path) -> 
     assert settings.users_file == users_file.resolve()
     assert bus_settings_from_env({BUS_CONFIG_ENV: str(settings_file)}) == settings
     assert bus_settings_from_env({}) == BusSettings()
+
+
+def test_a_worker_identity_owns_its_ids_and_no_other_identitys() -> None:
+    from crystalbox.errors import ProtocolError
+    from crystalbox.io.keys import is_owned_by, owned_worker_ids, worker_id_of
+
+    assert worker_id_of("node7", "host-12-ab") == "node7.host-12-ab"
+    assert is_owned_by("node7", "node7") and is_owned_by("node7.host-12-ab", "node7")
+    assert not is_owned_by("node70.x", "node7") and not is_owned_by("node7x", "node7")
+    assert owned_worker_ids("node7") == ("node7", "node7.$*")
+    with pytest.raises(ProtocolError, match="no '.'"):
+        worker_id_of("node.7", "x")
 
 
 def test_endpoints_must_agree_with_tls(certs: Path) -> None:
@@ -183,16 +203,7 @@ def test_endpoints_must_agree_with_tls(certs: Path) -> None:
     assert parse_endpoint("tls/[::1]:7447").loopback and not parse_endpoint("tcp/0.0.0.0:7447").loopback
 
 
-def test_router_warns_on_a_public_endpoint_without_tls(log_event) -> None:
-    # 0.0.0.0 is not loopback: the warning must come. The port is a fresh loopback one,
-    # so binding the wildcard address is brief and harmless.
-    endpoint = free_tcp_endpoint().replace("127.0.0.1", "0.0.0.0")
-    with log_event("crystalbox.io.bus", "without TLS") as warning, log_event("crystalbox.io.bus", "router listening") as info:
-        with Bus.router([free_tcp_endpoint(), endpoint], settings=BusSettings()):
-            pass
-    assert warning.event.is_set() and endpoint in warning.messages[0]
-    assert len(warning.messages) == 1  # the loopback endpoint is not warned about
-    assert endpoint in info.messages[0] and "no TLS, no authentication" in info.messages[0]
+# A non-loopback endpoint without TLS is refused unless --insecure: tests/security/test_open_bus.py.
 
 
 # ------------------------------------------------------------------------------ user/password
@@ -273,6 +284,8 @@ def _acl_files(kind: str, certs: Path, tmp_path: Path, users_file: Path) -> dict
 def test_acl_only_coordinators_query_evaluation_keys(kind: str, certs: Path, tmp_path: Path, users_file: Path,
                                                      short_problem, workers) -> None:
     files = _acl_files(kind, certs, tmp_path, users_file)
+    # A worker identity (its user name, or with certificate names only its CN) serves only the ids it owns.
+    worker = "crystalbox-worker.w-acl" if kind == "tls" else "worker.w-acl"
     protocol = "tls/" if kind == "tls" else "tcp/"
     endpoint = free_tcp_endpoint().replace("tcp/", protocol)
     settings = {role: load_bus_settings(path) for role, path in files.items()}
@@ -284,27 +297,36 @@ def test_acl_only_coordinators_query_evaluation_keys(kind: str, certs: Path, tmp
             Bus.client(endpoint, settings=settings["worker"]) as intruder, \
             Dispatcher(coordinator, short_problem) as dispatcher:
         group = workers(endpoint)
-        group.start("w-acl", files["worker"])
+        group.start(worker, files["worker"])
         # The coordinator (a client, as with a standalone router) sees the worker and gets results.
-        assert dispatcher.wait_for(lambda live: "w-acl" in live, JOIN_TIMEOUT), "the worker never joined"
-        assert {o.worker for o in dispatcher.evaluate_outcomes(laws, timeout=BATCH_TIMEOUT)} == {"w-acl"}
-        answers = coordinator.fetch(eval_key("w-acl"), payload=request.to_bytes(), timeout=10)
+        assert dispatcher.wait_for(lambda live: worker in live, JOIN_TIMEOUT), "the worker never joined"
+        assert {o.worker for o in dispatcher.evaluate_outcomes(laws, timeout=BATCH_TIMEOUT)} == {worker}
+        # ... from the session the router says holds the worker's token (coordinators may read that).
+        assert dispatcher.worker_session(worker) is not None
+        answers = coordinator.fetch(eval_key(worker), payload=request.to_bytes(), timeout=10)
         assert len(answers) == 1
         result = decode_message(answers[0], expect=(EvaluationResult,))
         assert [r.task_id for r in result.results] == [0, 1, 2]
         # A session authenticated as a worker asks the same worker the same thing: nothing
         # reaches it, and it does not see which workers exist either.
-        assert intruder.fetch(eval_key("w-acl"), payload=request.to_bytes(), timeout=3) == []
+        assert intruder.fetch(eval_key(worker), payload=request.to_bytes(), timeout=3) == []
         seen: list[str] = []
         watcher = intruder.watch_tokens(workers_selector(), seen.append, lambda _key: None)
         assert not dispatcher.wait_for(lambda _live: bool(seen), 1.0)
         watcher.close()
         assert seen == []
+        holders: list = []
+        answered = threading.Event()
+        intruder.token_holders(worker_token_key(worker), on_result=lambda h: (holders.append(h), answered.set()),
+                               timeout=3)
+        assert answered.wait(timeout=10)
+        assert holders == [None]  # nor which session holds a token
         # The embedded router's own session (``crystalbox run``) is not filtered.
         with Dispatcher(router, short_problem) as embedded:
-            assert embedded.wait_for(lambda live: "w-acl" in live, JOIN_TIMEOUT)
-            assert {o.worker for o in embedded.evaluate_outcomes(laws[:10], timeout=BATCH_TIMEOUT)} == {"w-acl"}
-    assert "refusing" not in group.log("w-acl")
+            assert embedded.wait_for(lambda live: worker in live, JOIN_TIMEOUT)
+            assert {o.worker for o in embedded.evaluate_outcomes(laws[:10], timeout=BATCH_TIMEOUT)} == {worker}
+            assert embedded.worker_session(worker) == dispatcher.worker_session(worker)
+    assert "refusing" not in group.log(worker)
 
 
 def test_zenoh_accepts_every_key_of_a_full_configuration(certs: Path, users_file: Path) -> None:
@@ -327,7 +349,9 @@ def test_zenoh_accepts_every_key_of_a_full_configuration(certs: Path, users_file
     assert acl["enabled"] is True and acl["default_permission"] == "deny"
     subjects = {s["id"]: s for s in acl["subjects"]}
     assert subjects["crystalbox-coordinators"]["cert_common_names"] == ["crystalbox-coordinator"]
-    assert subjects["crystalbox-workers"]["usernames"] == ["worker"]
+    assert subjects["worker worker"]["usernames"] == ["worker"]  # one subject per worker identity
+    assert json.loads(router.get_json("adminspace")) == {"enabled": True, "permissions": {"read": True,
+                                                                                         "write": False}}
     client = client_config("tls/127.0.0.1:7447", lease_ms=2500, settings=settings)
     assert json.loads(client.get_json("transport/auth/usrpwd/user")) == "coordinator"
     assert json.loads(client.get_json("transport/link/tx/lease")) == 2500
