@@ -95,6 +95,13 @@ class EvolutionSnapshot:
 
     ``random_state`` is :func:`random.getstate`'s tuple ``(version, (625 ints), gauss_next)``;
     ``population`` is in the evolution's order (tournament selection draws indices into it).
+
+    ``same_as[i]`` is the first slot holding the same individual as slot ``i`` (``i`` itself
+    if none before does). It is part of the state: DEAP's ``varOr`` reproduces an
+    individual by reference, so one individual can fill several slots, and NSGA-II's
+    ``assignCrowdingDist`` then writes one crowding distance for all of them (the last
+    slot's), which decides the order of the next selection among equal costs. An
+    evolution restored with those slots as separate individuals selects differently.
     """
 
     generation: int  # the next generation to ask for
@@ -102,6 +109,32 @@ class EvolutionSnapshot:
     stopped_early: bool
     random_state: tuple
     population: tuple[Scored, ...]
+    same_as: tuple[int, ...]
+
+
+def distinct_slots(size: int) -> tuple[int, ...]:
+    """``same_as`` of a population of ``size`` separate individuals (a log written before ``same_as``)."""
+    return tuple(range(size))
+
+
+def check_same_as(same_as: object, population: Sequence[Scored]) -> tuple[int, ...]:
+    """``same_as`` of ``population`` validated (it comes from a file): each slot names its first occurrence.
+
+    Raises
+    ------
+    ValueError
+        If it is not one int per slot, ``same_as[i]`` is not a first slot at or before
+        ``i``, or two slots said to hold one individual hold different laws or costs.
+    """
+    if not isinstance(same_as, (tuple, list)) or len(same_as) != len(population):
+        raise ValueError(f"same_as must list one slot per population member ({len(population)})")
+    for i, first in enumerate(same_as):
+        if not isinstance(first, int) or isinstance(first, bool) or not 0 <= first <= i or same_as[first] != first:
+            raise ValueError(f"same_as[{i}] must be the first slot of its individual, at or before {i}: {first!r}")
+        a, b = population[i], population[first]
+        if (a.law.tokens, a.law.constants, a.costs) != (b.law.tokens, b.law.constants, b.costs):
+            raise ValueError(f"same_as[{i}] = {first}, but the two slots hold different laws or costs")
+    return tuple(same_as)
 
 
 def check_random_state(state: object) -> tuple:
@@ -274,29 +307,38 @@ class Evolution:
         """
         if self._offspring is not None:
             raise RuntimeError("snapshot() between generations: tell() the last ask first")
+        first: dict[int, int] = {}
+        same_as = tuple(first.setdefault(id(individual), slot) for slot, individual in enumerate(self.population))
         return EvolutionSnapshot(generation=self.generation, done=self.done, stopped_early=self.stopped_early,
                                  random_state=self._random_state,
-                                 population=tuple(individual.scored for individual in self.population))
+                                 population=tuple(individual.scored for individual in self.population),
+                                 same_as=same_as)
 
     @classmethod
     def restore(cls, problem: Problem, gp_settings: GPSettings, snapshot: EvolutionSnapshot) -> Evolution:
         """An evolution that continues exactly where ``snapshot`` was taken.
 
         The individuals are rebuilt from their laws' tokens (the tree is the law; constants
-        live in the law, not the tree), with the costs NSGA-II used as their fitness.
+        live in the law, not the tree), with the costs NSGA-II used as their fitness; slots
+        that held one individual (``snapshot.same_as``) hold one individual again.
 
         Raises
         ------
         ValueError
-            If the random state is malformed, or a member's costs do not match the problem.
+            If the random state or ``same_as`` is malformed, or a member's costs do not
+            match the problem.
         """
         evolution = cls(problem, gp_settings)
         evolution._random_state = check_random_state(snapshot.random_state)
+        same_as = check_same_as(snapshot.same_as, snapshot.population)
         n_costs = len(problem.objectives.costs)
         population = []
-        for scored in snapshot.population:
+        for slot, scored in enumerate(snapshot.population):
             if len(scored.costs) != n_costs or not all(math.isfinite(c) for c in scored.costs):
                 raise ValueError(f"a snapshot member needs {n_costs} finite costs, got {scored.costs!r}")
+            if same_as[slot] != slot:
+                population.append(population[same_as[slot]])
+                continue
             individual = evolution._individual(law_to_deap(scored.law, evolution._pset))
             evolution._assign(individual, scored)
             population.append(individual)
@@ -333,4 +375,5 @@ def evolve(problem: Problem, gp_settings: GPSettings,
     return evolution
 
 
-__all__ = ["Evolution", "EvolutionSnapshot", "GenerationSummary", "Scored", "check_random_state", "evolve"]
+__all__ = ["Evolution", "EvolutionSnapshot", "GenerationSummary", "Scored", "check_random_state", "check_same_as",
+           "distinct_slots", "evolve"]

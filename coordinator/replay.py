@@ -8,16 +8,23 @@
     json.dumps(replay_json(log))
     publish_replay(log, "tcp/127.0.0.1:7447")  # the final front on the bus, as if the run had just ended
 
-The file is read front to back with MCAP's stream reader (:func:`crystalbox.io.runlog.read_log`),
-which needs neither the summary nor the footer: a killed run's log is read up to its last
-complete record, and only generations whose ``/generation`` message was written count
-(the evaluations of a generation in progress are dropped). ``analysis.mcap`` beside the
-log is read too when present. Nothing read is unpickled or evaluated; laws are rebuilt
-with :func:`~crystalbox.expression.law_from_wire` and the random state is checked.
+The file is read front to back (:func:`crystalbox.io.runlog.read_log`), which needs
+neither the summary nor the footer: a killed run's log is read up to its last complete
+record, and only generations whose ``/generation`` message was written count (the
+evaluations of a generation in progress are dropped). Every CRC is checked; a damaged part
+(and a record that does not rebuild) is :attr:`RunLog.damage`, shown by the summaries,
+with the rest of the log read around it. :func:`resume_state` refuses a log damaged where
+the records it needs are (``/run``, ``/worker``, ``/evaluation``, ``/generation``), naming
+the last good generation; damage elsewhere (a trajectory, the final front) does not
+stop a resume. ``analysis.mcap`` beside the log is read too when present. Nothing read is
+unpickled or evaluated; laws are rebuilt with :func:`~crystalbox.expression.law_from_wire`
+and the random state is checked.
 """
 
 from __future__ import annotations
 
+import bisect
+import dataclasses
 import logging
 import threading
 from collections.abc import Mapping, Sequence
@@ -30,16 +37,20 @@ from crystalbox.errors import CrystalboxError
 from crystalbox.front import FrontMember
 from crystalbox.io.bus import Bus
 from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, problem_from_wire, problem_hash
-from crystalbox.io.runlog import LoggedMessage, LogKind, RunLogError, analysis_log_path, read_log
+from crystalbox.io.runlog import (CorruptLogError, Damage, LoggedMessage, LogKind, RunLogError, analysis_log_path,
+                                  read_log)
 from crystalbox.records import number_from_json
 
-from .evolution import EvolutionSnapshot, check_random_state
+from .evolution import EvolutionSnapshot, check_random_state, check_same_as, distinct_slots
 from .publication import publish_front
 from .front import FRONT_MEMBER
 from .runlog import LOG_LIMITS, RECORD_LIMITS, evaluation_from_record, member_from_record, plain
 from .settings import GPSettings
 
 logger = logging.getLogger(__name__)
+
+#: What a resume reads (the last generation, the cache) and carries over into the new log.
+RESUME_TOPICS = frozenset({"/run", "/worker", "/evaluation", "/generation"})
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -75,6 +86,7 @@ class RunLog:
     analysis: tuple[Mapping[str, Any], ...] = ()  # /analysis records of analysis.mcap beside the log, if any
     analysis_path: Path | None = None  # that file, if it was there
     analysis_version: int | None = None  # its format version (1 wrote some non-finite numbers as null)
+    damage: tuple[Damage, ...] = ()  # damaged parts of the file, records that do not rebuild; in file order
 
     @property
     def run_id(self) -> str:
@@ -95,6 +107,11 @@ class RunLog:
     @property
     def cache_hits(self) -> int:
         return sum(row.cache_hits for row in self.generations)
+
+    @property
+    def config_toml(self) -> str | None:
+        """The configuration's TOML text as the run was given it (None if it was not known)."""
+        return self.run["config_toml"]
 
 
 def _complete(messages: Sequence[LoggedMessage]) -> list[LoggedMessage]:
@@ -119,20 +136,31 @@ def _row(record: Mapping[str, Any], evaluations: int, workers: int | None, lost:
 
 
 def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
-    """Read a run log, complete or cut short by a kill, and ``analysis.mcap`` beside it if present.
+    """Read a run log, complete, cut short by a kill or damaged, and ``analysis.mcap`` beside it if present.
+
+    A damaged part of the file (a chunk that fails its CRC, a broken record) and a record
+    that does not rebuild (a malformed /generation or /front, say) are listed in
+    :attr:`RunLog.damage`, and the rest is read: it is for :func:`resume_state` to refuse
+    a log damaged where it reads, and for the summaries to show it.
 
     Raises
     ------
+    CorruptLogError
+        If the /run record is lost to damage (nothing identifies the run).
     RunLogError
-        If the file is not MCAP, not a crystalbox run log, of another format version, has
-        no /run message first, or a message lacks a required key (also for ``analysis.mcap``).
+        If the file is not MCAP, not a crystalbox run log, of another format version, or
+        has no /run message first; for ``analysis.mcap`` also if a message is malformed.
     OSError
         If the file cannot be opened.
     """
     path = Path(path)
-    contents = read_log(path, LogKind.RUN)
+    contents = read_log(path, LogKind.RUN, damaged_ok=True)
     messages = list(contents.messages)
     if not messages or messages[0].topic != "/run":
+        first = contents.damage[0] if contents.damage else None
+        if first is not None and (not messages or first.offset < messages[0].offset):
+            raise CorruptLogError(f"{path} is corrupt at {first.describe()}: its /run record, which says what "
+                                  f"the run was, is lost"[:600])
         raise RunLogError(f"{path}: the first message must be /run")
     messages = _complete(messages)
     counts: dict[int, int] = {}
@@ -141,9 +169,10 @@ def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
     live: set[str] = set()
     seen_workers = False
     lost = 0
-    try:
-        for message in messages:
-            record = message.record
+    unreadable: list[tuple[LoggedMessage, str]] = []
+    for message in messages:
+        record = message.record
+        try:
             if message.topic == "/evaluation":
                 counts[int(record["generation"])] = counts.get(int(record["generation"]), 0) + 1
             elif message.topic == "/worker":
@@ -162,11 +191,24 @@ def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
                 lost = 0
             elif message.topic == "/front":
                 if not isinstance(record["front"], list):
-                    raise TypeError("/front: front must be an array")
+                    raise TypeError("front must be an array")
                 front = tuple(FRONT_MEMBER.from_record(member, f"/front[{i}]", limits=RECORD_LIMITS)
                               for i, member in enumerate(record["front"]))
-    except (KeyError, IndexError, TypeError, ValueError) as error:
-        raise RunLogError(f"{path}: malformed message: {error!r}"[:300]) from None
+        except (KeyError, IndexError, TypeError, ValueError) as error:
+            unreadable.append((message, f"a {message.topic} record that does not rebuild: {error!r}"[:300]))
+    damage = list(contents.damage)
+    if unreadable:
+        dropped = {id(message) for message, _ in unreadable}
+        messages = [message for message in messages if id(message) not in dropped]
+        damage += [Damage(offset=message.offset, chunk=message.chunk, reason=reason, topics=frozenset({message.topic}),
+                          lost=1, before=0, resumed_at=next((m.offset for m in messages if m.offset > message.offset),
+                                                            None)) for message, reason in unreadable]
+        for message, reason in unreadable:
+            logger.warning("%s is corrupt at byte %d: %s", path, message.offset, reason)
+    # ``before`` counts the messages kept, of records before the damage.
+    offsets = [message.offset for message in messages]
+    damage = sorted((dataclasses.replace(d, before=bisect.bisect_left(offsets, d.offset)) for d in damage),
+                    key=lambda d: d.offset)
     found = analysis_log_path(path)
     records: tuple[Mapping[str, Any], ...] = ()
     version = None
@@ -179,7 +221,7 @@ def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
                   messages=tuple(messages), truncated=contents.truncated,
                   trajectories=tuple(m.record for m in messages if m.topic == "/trajectory"),
                   analysis=records, analysis_path=found if analysis and found.exists() else None,
-                  analysis_version=version)
+                  analysis_version=version, damage=tuple(damage))
 
 
 # ----------------------------------------------------------------------------- summaries
@@ -187,6 +229,24 @@ def read_run_log(path: str | Path, *, analysis: bool = True) -> RunLog:
 
 def _cost(value: float) -> str:
     return f"{value:.6g}"
+
+
+def _front_lost(log: RunLog) -> bool:
+    return log.front is None and any(d.loses({"/front"}) for d in log.damage)
+
+
+def _generations_around(log: RunLog, damage: Damage) -> tuple[list[int], list[int]]:
+    """The complete generations of the log before ``damage`` and after it."""
+    numbers = [(i, int(m.record["generation"])) for i, m in enumerate(log.messages) if m.topic == "/generation"]
+    return [g for i, g in numbers if i < damage.before], [g for i, g in numbers if i >= damage.before]
+
+
+def _damage_line(log: RunLog, damage: Damage) -> str:
+    """What is damaged and what it sits between, in the log's terms."""
+    before, after = _generations_around(log, damage)
+    between = (f"after generation {before[-1]}" if before else "before generation 0") + (
+        f", before generation {after[0]}" if after else "")
+    return f"{damage.describe()} ({between})"
 
 
 def _critical(record: Mapping[str, Any], version: int | None) -> str:
@@ -209,7 +269,10 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
     """
     header = (f"run {log.run_id}: {log.run['problem_name']}, seed {log.seed}, "
               f"{len(log.generations)} complete generation(s)"
-              + (", cut short" if log.truncated else "") + ("" if log.front is not None else ", not finished"))
+              + (", cut short" if log.truncated else "") + (", corrupt" if log.damage else "")
+              + ("" if log.front is not None else ", not finished" if not _front_lost(log) else ", final front lost"))
+    for damage in log.damage:
+        header += f"\ndamaged: {_damage_line(log, damage)}"
     if log.run.get("resumed_from"):
         header += f"\nresumed from {log.run['resumed_from']['path']} after generation " \
                   f"{log.run['resumed_from']['generation']}"
@@ -253,7 +316,10 @@ def replay_json(log: RunLog) -> dict:
     return {
         "path": str(log.path), "run_id": log.run_id, "problem_name": log.run["problem_name"],
         "problem_hash": log.run["problem_hash"], "seed": log.seed, "resumed_from": log.run["resumed_from"],
-        "truncated": log.truncated, "finished": log.front is not None,
+        "truncated": log.truncated, "finished": log.front is not None, "corrupt": bool(log.damage),
+        "damage": [{"offset": d.offset, "chunk": d.chunk, "reason": d.reason,
+                    "topics": None if d.topics is None else sorted(d.topics), "lost": d.lost,
+                    "resumed_at": d.resumed_at} for d in log.damage],
         "generations": [{"generation": r.generation, "evaluations": r.evaluations, "asked": r.asked,
                          "evaluated": r.evaluated, "cache_hits": r.cache_hits,
                          "penalised_unsent": r.penalised_unsent,
@@ -281,6 +347,10 @@ def front_publication(log: RunLog, source: FrontSource = FrontSource.REPLAY) -> 
         If the run did not finish (no /front) or its records do not rebuild.
     """
     if log.front is None:
+        if _front_lost(log):
+            damage = next(d for d in log.damage if d.loses({"/front"}))
+            raise CorruptLogError(f"{log.path} is corrupt at {damage.describe()}: its final front is lost "
+                                  f"(`crystalbox run --resume {log.path}` computes it again)"[:600])
         raise RunLogError(f"{log.path}: the run did not finish, there is no final front to publish "
                           f"(resume it with `crystalbox run --resume {log.path}`)")
     try:
@@ -341,11 +411,19 @@ class ResumeState:
 def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> ResumeState:
     """The state after the log's last complete generation, checked against ``problem`` and ``gp_settings``.
 
+    Damage where no record a resume reads was (:data:`RESUME_TOPICS`: a trajectory, the
+    final front, an index) does not matter; damage where one was, or may have been, does.
+
     Raises
     ------
+    CorruptLogError
+        If the log is damaged where a resume reads: naming the file, the byte offset and
+        chunk, the last good generation before it and the generations after it, and how
+        to resume from the last good one all the same (a copy of the file cut before it).
     RunLogError
         If the log has no complete generation, was written for another problem, or holds invalid data.
     """
+    check_resumable(log)
     if log.run["problem_hash"] != problem_hash(problem):
         raise RunLogError(f"{log.path} was written for problem {log.run['problem_hash'][:12]}, "
                           f"not this one ({problem_hash(problem)[:12]}): resume with the same configuration")
@@ -362,9 +440,16 @@ def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> Resu
         population = tuple(member_from_record(member, problem, f"/generation {last['generation']}.population[{i}]")
                            for i, member in enumerate(last["population"]))
         state = last["evolution"]
+        # Logs written before same_as knew only separate individuals.
+        same_as = check_same_as(state.get("same_as", distinct_slots(len(population))), population)
+        if "same_as" not in state and not state["done"] and int(state["next_generation"]) >= 2:
+            logger.warning("%s was written before logs kept which population slots hold one individual: the "
+                           "resumed run may order individuals of equal costs otherwise than the uninterrupted one "
+                           "would have, and end with another front", log.path)
         snapshot = EvolutionSnapshot(generation=int(state["next_generation"]), done=bool(state["done"]),
                                      stopped_early=bool(state["stopped_early"]),
-                                     random_state=check_random_state(state["random_state"]), population=population)
+                                     random_state=check_random_state(state["random_state"]), population=population,
+                                     same_as=same_as)
         evaluations = []
         for message in log.messages:
             if message.topic == "/evaluation" and not message.record["cache_hit"]:
@@ -374,10 +459,42 @@ def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> Resu
         if isinstance(error, RunLogError):
             raise
         raise RunLogError(f"{log.path}: cannot resume from it: {error!r}"[:300]) from None
-    history = tuple(m for m in log.messages if m.topic in ("/worker", "/evaluation", "/generation"))
+    history = tuple(m for m in log.messages if m.topic in RESUME_TOPICS - {"/run"})
     return ResumeState(run_id=log.run_id, generation=int(last["generation"]), snapshot=snapshot,
                        evaluations=tuple(evaluations), history=history)
 
 
-__all__ = ["GenerationRow", "LoggedMessage", "ResumeState", "RunLog", "RunLogError", "format_replay",
+def check_resumable(log: RunLog) -> None:
+    """Refuse a log damaged where a resume reads (:data:`RESUME_TOPICS`), as :func:`resume_state` does.
+
+    Also for a log with no complete generation, before a run starts again from its
+    configuration: the damage may have held generations.
+
+    Raises
+    ------
+    CorruptLogError
+        As :func:`resume_state`.
+    """
+    for damage in log.damage:
+        if damage.loses(RESUME_TOPICS):
+            raise CorruptLogError(_refusal(log, damage))
+
+
+def _refusal(log: RunLog, damage: Damage) -> str:
+    """Why a damaged log is not resumed, and what can be done."""
+    before, after = _generations_around(log, damage)
+    held = ("records of unknown channels, which may be what a resume reads" if damage.topics is None else
+            f"{'' if damage.lost is None else f'{damage.lost} '}records of {', '.join(sorted(damage.topics))}, "
+            f"which a resume reads")
+    good = f"the last good generation is {before[-1]}" if before else "no generation before it is complete"
+    later = f", and generation(s) {after[0]}..{after[-1]} follow the damage" if after else ""
+    cut = Path(log.path).with_name(Path(log.path).stem + f"-cut-{damage.offset}.mcap")
+    instead = f"resume from generation {before[-1]}" if before else "start afresh from its configuration"
+    return (f"{log.path} is corrupt at {damage.where}: {damage.reason}; it held {held}, so the log is not "
+            f"resumed: {good}{later}. To {instead} all the same, resume from a copy cut before the damage: "
+            f"head -c {damage.offset} {log.path} > {cut}")
+
+
+__all__ = ["CorruptLogError", "GenerationRow", "LoggedMessage", "RESUME_TOPICS", "ResumeState", "RunLog", "RunLogError",
+           "check_resumable", "format_replay",
            "front_publication", "publish_replay", "read_run_log", "replay_json", "resume_state"]

@@ -104,10 +104,14 @@ def member_from_record(record: Mapping[str, Any], problem: Problem, where: str) 
 
 
 def snapshot_record(snapshot: EvolutionSnapshot) -> dict:
-    """The evolution's state; the random state as JSON lists (rebuilt and checked on read)."""
+    """The evolution's state; the random state as JSON lists (rebuilt and checked on read).
+
+    ``same_as``: per population slot, the first slot holding the same individual
+    (:class:`~coordinator.evolution.EvolutionSnapshot`; a resumed run needs it to select as the original).
+    """
     version, internal, gauss_next = snapshot.random_state
     return {"next_generation": snapshot.generation, "done": snapshot.done, "stopped_early": snapshot.stopped_early,
-            "random_state": [version, list(internal), gauss_next]}
+            "random_state": [version, list(internal), gauss_next], "same_as": list(snapshot.same_as)}
 
 
 def versions() -> dict[str, str | None]:
@@ -233,12 +237,14 @@ class RunLogWriter(LogWriter):
         The file to create (replaced if present).
     run
         The /run record (:func:`run_record`); also stored as MCAP metadata ``crystalbox.run``.
+    chunk_size
+        As :class:`~crystalbox.io.runlog.LogWriter` (default ``CHUNK_SIZE``, ~512 KiB).
     """
 
-    def __init__(self, path: str | Path, run: Mapping[str, Any]) -> None:
+    def __init__(self, path: str | Path, run: Mapping[str, Any], *, chunk_size: int | None = None) -> None:
         started = time.perf_counter()
         self.seconds = 0.0  # spent logging: in this writer and in the blocks timed with timed()
-        super().__init__(path, LogKind.RUN, metadata={"crystalbox.run": {
+        super().__init__(path, LogKind.RUN, chunk_size=chunk_size, metadata={"crystalbox.run": {
             "run_id": str(run["run_id"]), "seed": str(run["seed"]), "problem_hash": str(run["problem_hash"]),
             "config_toml": run["config_toml"] or "", "settings": json.dumps(run["settings"])}})
         try:

@@ -20,8 +20,9 @@ from mcap.writer import Writer
 
 from coordinator import Progress, RunSettings, run
 from coordinator.front import FRONT_MEMBER
-from coordinator.replay import RunLogError, format_replay, read_run_log, replay_json
-from coordinator.runlog import SCHEMAS, subsample_indices
+from coordinator.evolution import Evolution
+from coordinator.replay import RunLogError, format_replay, read_run_log, replay_json, resume_state
+from coordinator.runlog import SCHEMAS, RunLogWriter, subsample_indices
 from crystalbox import cli
 from crystalbox.frequency import kuramoto_order_parameter
 from analysis.log import AnalysisLogWriter, read_analysis_log
@@ -268,6 +269,35 @@ def test_resume_from_a_log_truncated_after_generation_2(config, uninterrupted, t
     resumed = run(config, RunSettings(out_dir=tmp_path / "d", workers=0, resume=tmp_path / "cut.mcap"),
                   evaluator=LocalEvaluator())
     assert resumed.front_json.read_bytes() == uninterrupted.front_json.read_bytes()
+
+
+def test_slots_holding_one_individual_are_logged_and_restored_as_one(config, uninterrupted, tmp_path):
+    """DEAP's varOr reproduces by reference: the log says which slots share an individual, restore shares them."""
+    log = read_run_log(uninterrupted.front_json.parent / "run.mcap")
+    last = [m.record for m in log.messages if m.topic == "/generation"][-1]
+    same_as = last["evolution"]["same_as"]
+    assert len(same_as) == len(last["population"]) and any(first != slot for slot, first in enumerate(same_as))
+    for slot, first in enumerate(same_as):
+        assert last["population"][slot] == last["population"][first]
+    state = resume_state(log, config.search_problem, config.gp)
+    assert state.snapshot.same_as == tuple(same_as)
+    population = Evolution.restore(config.search_problem, config.gp, state.snapshot).population
+    assert [next(i for i, other in enumerate(population) if other is individual) for individual in population] == \
+        same_as
+    # A log's same_as is checked: one that names a later slot, or a slot with another law, is refused.
+    path = uninterrupted.front_json.parent / "run.mcap"
+    for bad in ([len(same_as) - 1] * len(same_as), [0] * len(same_as), same_as[:-1]):
+        record = dict(last, evolution=dict(last["evolution"], same_as=bad))
+        forged = tmp_path / "forged.mcap"
+        contents = read_log(path)
+        with RunLogWriter(forged, contents.records("/run")[0]) as writer:
+            for message in contents.messages[1:]:
+                if message.topic == "/generation" and message.record["generation"] == last["generation"]:
+                    writer.write("/generation", record)
+                else:
+                    writer.write_bytes(message.topic, message.data)
+        with pytest.raises(RunLogError, match="same_as"):
+            resume_state(read_run_log(forged), config.search_problem, config.gp)
 
 
 def test_resume_refuses_other_settings(config, uninterrupted, tmp_path):
