@@ -26,7 +26,8 @@ checks of critical values, and the report and service for a whole front.
 * :func:`amplitude_equations`, :func:`compare_order_parameter` — averaging at N in closed
   form for linear (mean-field) laws, and the predicted Kuramoto r against the simulated.
 * :func:`study_law`, :func:`write_report`, :func:`analyze_publication`, :func:`serve` —
-  the analysis service.
+  the analysis service; :class:`Isolation` — each received law studied in a child
+  process under a deadline.
 
 The derivation is in ``docs/averaging.md``, the methods in ``docs/continuation.md``.
 """
@@ -65,7 +66,8 @@ from .numeric import evaluate_expressions
 from .overrides import apply_overrides, override_names
 from .parameters import ContinuationParameter, apply_parameter, continuation_parameter, parameter_names
 from .report import FrontReport, analysis_record, write_report
-from .service import FrontAnalysis, ServiceSettings, analyze_publication, serve
+from .isolation import Isolation
+from .service import FrontAnalysis, FrontRefused, ServiceSettings, analyze_publication, serve
 from .study import LawStudy, Stage, StageResult, StageStatus, StudySettings, study_law
 from .symbolic import LawKind, LinearCoefficients, PreparedLaw, fold_constants, prepare_law
 from .tongue import ArnoldTongue, arnold_tongue
@@ -80,8 +82,8 @@ __all__ = [
     "Confirmation", "ConfirmationSettings", "ContinuationParameter", "ContinuationProblem", "ContinuationResult",
     "ContinuationSettings", "ContourData", "CriticalValue", "Curve", "EndReason", "Engine", "Equilibrium",
     "EquilibriumSearch",
-    "EquilibriumSettings", "FloquetResult", "FloquetSettings", "FloquetStatus", "FrontAnalysis", "FrontReport",
-    "LawKind", "LawStudy", "LinearCoefficients", "NewtonStatus", "Observable", "PointComparison", "PointKind",
+    "EquilibriumSettings", "FloquetResult", "FloquetSettings", "FloquetStatus", "FrontAnalysis", "FrontRefused",
+    "FrontReport", "Isolation", "LawKind", "LawStudy", "LinearCoefficients", "NewtonStatus", "Observable", "PointComparison", "PointKind",
     "PreparedLaw", "PseudoArclength", "ServiceSettings", "SpecialPoint", "Stability", "Stage", "StageResult",
     "StageStatus", "StudySettings",
     "ValidationReport", "ValidationSettings", "analysis_record", "analyze", "analyze_publication", "apply_overrides",

@@ -131,6 +131,7 @@ def analyze(
     *,
     method: AveragingMethod = AveragingMethod.AUTO,
     settings: EquilibriumSettings = EquilibriumSettings(),
+    prepared: PreparedLaw | None = None,
 ) -> Analysis:
     """Fold and classify a law, average the controlled network, find and classify equilibria.
 
@@ -147,6 +148,10 @@ def analyze(
         Averaging path; ``auto`` is symbolic for polynomial laws.
     settings
         Equilibrium search settings.
+    prepared
+        ``law`` already prepared (:func:`~analysis.symbolic.prepare_law`) for the problem
+        with these overrides, so that a caller which simplified it as a stage of its own
+        (:func:`analysis.study.study_law`) does not simplify it twice; None prepares it here.
 
     Returns
     -------
@@ -160,7 +165,10 @@ def analyze(
         On a law the network cannot run (a sensor it does not have).
     """
     problem = apply_overrides(problem, overrides or {})
-    prepared = prepare_law(law, problem)
+    if prepared is None:
+        prepared = prepare_law(law, problem)
+    elif prepared.law != law:
+        raise ValueError("prepared is the preparation of another law")
     system = average(problem, prepared, method=method)
     base = 2.0 / np.sqrt(np.asarray(problem.network.beta, dtype=float))
     starts = (reduced_trajectory_start(problem), np.concatenate((base, np.zeros(problem.network.size - 1))))

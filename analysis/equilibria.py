@@ -8,7 +8,10 @@ Method
 2. Integration of the averaged system to steady state (scipy LSODA with the analytic
    Jacobian) from the state matching the network's initial condition and from the
    uncontrolled limit cycle; an end point at rest is polished by Newton. An amplitude
-   that collapses to zero stops the integration and is reported.
+   that collapses to zero stops the integration and is reported, and so does an
+   integration that has not reached its end after ``integration_max_steps`` steps (the
+   step size collapses on some nonpolynomial laws: ``xdot0*exp(-xdot1)`` from the
+   uncontrolled limit cycle takes 10⁵ steps for t = 0.1 of 4000).
 3. Duplicates (phases compared modulo 2π, an amplitude sign flip folded into the phase)
    are merged; each equilibrium is classified by the eigenvalues of the analytic
    Jacobian (Strogatz, *Nonlinear Dynamics and Chaos*, §6.3): stable if every real part
@@ -31,11 +34,14 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.integrate import solve_ivp
+from scipy.integrate import LSODA
+from scipy.optimize import brentq
 
 from .averaging import AMPLITUDE_FLOOR, AveragedSystem
 
 logger = logging.getLogger(__name__)
+
+_EPS = np.finfo(float).eps
 
 
 class Stability(enum.StrEnum):
@@ -75,6 +81,9 @@ class EquilibriumSettings:
         Number of start phase differences per phase (a grid over (−π, π]).
     integration_time
         Length of the integrations to steady state, in units of the slow time.
+    integration_max_steps
+        Steps an integration may take before it is given up (reported as a note): the
+        paper's laws need 3 000–9 000 steps for ``integration_time = 4000``.
     stability_tolerance
         Real parts within ± this count as zero (neutral).
     amplitude_threshold
@@ -88,6 +97,7 @@ class EquilibriumSettings:
     amplitude_scales: tuple[float, ...] = (0.5, 1.0, 1.5)
     phase_starts: int = 6
     integration_time: float = 4000.0
+    integration_max_steps: int = 40_000
     stability_tolerance: float = 1e-9
     amplitude_threshold: float = 1e-6
     seed: int = 20261212
@@ -103,6 +113,8 @@ class EquilibriumSettings:
             raise ValueError(f"phase_starts must be >= 1, got {self.phase_starts}")
         if not self.integration_time > 0:
             raise ValueError(f"integration_time must be > 0, got {self.integration_time}")
+        if self.integration_max_steps < 1:
+            raise ValueError(f"integration_max_steps must be >= 1, got {self.integration_max_steps}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -289,31 +301,51 @@ def integrate_to_rest(
     """Integrate the averaged system from ``start``; the end state and a note (or None).
 
     The note reports an amplitude collapse (the oscillator is quenched; its phase has no
-    meaning) or a state still moving at the end (no stationary solution reached: e.g.
-    phase drift, unlocked).
+    meaning), a state still moving at the end (no stationary solution reached: e.g.
+    phase drift, unlocked), or an integration given up after
+    ``settings.integration_max_steps`` steps.
+
+    Method: scipy's LSODA stepped here rather than through ``solve_ivp``, which has no
+    bound on the number of steps; the collapse of an amplitude (``min_j R_j = 1e-8``) is
+    located on the step's dense output as ``solve_ivp`` locates a terminal event.
     """
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         value = system.vector_field(y)
         return np.where(np.isfinite(value), value, 0.0)
 
-    def collapse(t: float, y: np.ndarray) -> float:
+    def collapse(y: np.ndarray) -> float:
         return float(np.min(np.abs(y[: system.size]))) - 1e-8
 
-    collapse.terminal = True
-    solution = solve_ivp(
-        rhs, (0.0, settings.integration_time), start, method="LSODA", jac=lambda t, y: np.nan_to_num(system.jacobian(y)),
-        events=collapse if system.size > 1 else None, rtol=1e-9, atol=1e-11,
-    )
-    end = solution.y[:, -1]
-    if solution.status == 1:
-        quenched = int(np.argmin(np.abs(end[: system.size])))
-        return end, (
-            f"from {np.round(start, 3).tolist()} the amplitude R{quenched} decays to zero "
-            f"(t = {solution.t[-1]:.0f}): oscillator {quenched} is quenched; its phase is undefined"
-        )
-    if not solution.success:
-        return end, f"integration from {np.round(start, 3).tolist()} failed: {solution.message}"
+    solver = LSODA(rhs, 0.0, np.asarray(start, dtype=float), settings.integration_time,
+                   jac=lambda t, y: np.nan_to_num(system.jacobian(y)), rtol=1e-9, atol=1e-11)
+    watch = system.size > 1
+    previous = collapse(solver.y) if watch else 0.0
+    steps = 0
+    while solver.status == "running":
+        if steps == settings.integration_max_steps:
+            return solver.y.copy(), (
+                f"integration from {np.round(start, 3).tolist()} given up after {steps} steps at t = "
+                f"{solver.t:.3g} of {settings.integration_time:g} (the step size collapsed): no stationary state "
+                "reached")
+        t_old = solver.t
+        message = solver.step()
+        steps += 1
+        if solver.status == "failed":
+            return solver.y.copy(), f"integration from {np.round(start, 3).tolist()} failed: {message}"
+        if watch:
+            current = collapse(solver.y)
+            if (previous <= 0 <= current) or (previous >= 0 >= current):  # solve_ivp's test
+                dense = solver.dense_output()
+                when = brentq(lambda t: collapse(dense(t)), t_old, solver.t, xtol=4 * _EPS, rtol=4 * _EPS)
+                end = dense(when)
+                quenched = int(np.argmin(np.abs(end[: system.size])))
+                return end, (
+                    f"from {np.round(start, 3).tolist()} the amplitude R{quenched} decays to zero "
+                    f"(t = {when:.0f}): oscillator {quenched} is quenched; its phase is undefined"
+                )
+            previous = current
+    end = solver.y.copy()
     speed = float(np.max(np.abs(system.vector_field(end))))
     if not speed < 1e-6:
         return end, (

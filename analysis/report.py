@@ -5,24 +5,36 @@ into one directory, a Markdown report and the PNG figures it links: for each law
 bifurcation diagrams against its parameter at several couplings and against the coupling
 at several parameter values, the (c, parameter) plane, and the Kuramoto order parameter
 controlled against uncontrolled; once, the Arnold tongue of the uncontrolled system.
-It also returns each law's ``/analysis`` log record (:func:`analysis_record`).
+:func:`analysis_record` is each law's ``/analysis`` log record.
+
+The report is built from sections, plain data: :func:`law_section` draws one law's
+figures and returns its :class:`ReportSection` (lines, figure names, its row of the
+summary table), :func:`tongue_section` the same for the Arnold tongue, and
+:func:`assemble_report` writes ``report.md`` from them. The analysis service studies each
+law in a child process (:mod:`analysis.isolation`), which sends its section back as JSON
+(:meth:`ReportSection.to_json`, checked by :meth:`ReportSection.from_json`); text that
+came from a peer (the problem's name, the run id) goes through
+:func:`crystalbox.terminal.printable` before it is written.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import re
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from crystalbox import Problem, law_to_wire, to_infix
 from crystalbox.records import json_number
+from crystalbox.terminal import printable
 
 from .branches import ContinuationResult
 from .figures import draw_arnold_tongue, draw_bifurcation, draw_kuramoto, draw_parameter_plane, save
-from .study import LawStudy, locked_at
+from .study import LawStudy, Stage, StageStatus, locked_at
 from .tongue import ArnoldTongue
 
 #: |ΔΩ| below this is drawn as locked in the Arnold tongue.
@@ -64,15 +76,76 @@ def _interval_text(intervals: Sequence[tuple[float, float]], name: str) -> str:
     return f"a stable locked state exists for {name} ∈ " + " ∪ ".join(parts)
 
 
+#: A figure's file name: a plain name in the report directory (what a section may link).
+FIGURE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}\.png")
+_MAX_SECTION_LINES = 10_000
+_MAX_LINE = 100_000
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class ReportSection:
+    """A part of ``report.md``: its Markdown lines, the figures it links, and its summary row.
+
+    Attributes
+    ----------
+    lines
+        Markdown lines, in order.
+    figures
+        File names (:data:`FIGURE_NAME`) of the PNG files it links, in the report directory.
+    summary
+        For a law, its row of the front's summary table (index, law, critical values,
+        Floquet verdict); None for a section of the front (the Arnold tongue).
+    """
+
+    lines: tuple[str, ...]
+    figures: tuple[str, ...] = ()
+    summary: tuple[str, str, str, str] | None = None
+
+    def to_json(self) -> dict:
+        return {"lines": list(self.lines), "figures": list(self.figures),
+                "summary": None if self.summary is None else list(self.summary)}
+
+    @classmethod
+    def from_json(cls, data: object) -> ReportSection:
+        """A section from :meth:`to_json` data, every field checked (a child process sent it).
+
+        Raises
+        ------
+        ValueError
+            On a wrong shape or type, too many or too long lines, or a figure name that
+            is not a plain ``.png`` name (no directory, no ``..``).
+        """
+        if not isinstance(data, dict) or set(data) != {"lines", "figures", "summary"}:
+            raise ValueError("a report section is a map of lines, figures and summary")
+        lines, figures, summary = data["lines"], data["figures"], data["summary"]
+        if not isinstance(lines, list) or len(lines) > _MAX_SECTION_LINES or not all(
+                isinstance(line, str) and len(line) <= _MAX_LINE for line in lines):
+            raise ValueError(f"a report section's lines are at most {_MAX_SECTION_LINES} strings")
+        if not isinstance(figures, list) or len(figures) > 100 or not all(
+                isinstance(name, str) and FIGURE_NAME.fullmatch(name) for name in figures):
+            raise ValueError("a report section's figures are plain .png file names")
+        if summary is not None and (not isinstance(summary, list) or len(summary) != 4 or not all(
+                isinstance(cell, str) and len(cell) <= _MAX_LINE for cell in summary)):
+            raise ValueError("a report section's summary is four strings")
+        return cls(lines=tuple(lines), figures=tuple(figures), summary=None if summary is None else tuple(summary))
+
+
+def _file_stem(name: str) -> str:
+    # Parameter names are identifiers (crystalbox.primitives checks them); the file name
+    # does not rely on it.
+    return re.sub(r"[^A-Za-z0-9_]", "_", name)[:40] or "p"
+
+
 def _figures(study: LawStudy, directory: Path) -> dict[str, Path]:
     made: dict[str, Path] = {}
     stem = f"law{study.index}"
     name = study.law_parameter or "k"
+    file_name = _file_stem(name)
     if study.law_family or study.law_continuation is not None:
         family = [(f"c = {c:.4g}", r) for c, r in study.law_family] or [("nominal c", study.law_continuation)]
         made["law_parameter"] = save(draw_bifurcation(
             family, title=f"law {study.index}: stationary states of the averaged system against {name}",
-        ), directory / f"{stem}-vs-{name}.png")
+        ), directory / f"{stem}-vs-{file_name}.png")
     if study.coupling_family or study.coupling_continuation is not None:
         family = [(f"{name} = {p:.4g}", r) for p, r in study.coupling_family] or [
             (f"{name} nominal", study.coupling_continuation)]
@@ -230,9 +303,48 @@ def _stage_table(study: LawStudy) -> list[str]:
     """A table of the stages that failed or were skipped: stage, status, message."""
     lines = ["| stage | status | message |", "|---|---|---|"]
     for stage in study.unsuccessful:
-        message = stage.message.replace("|", "\\|").replace("\n", " ")
+        message = printable(stage.message.replace("\n", " ")).replace("|", "\\|")
         lines.append(f"| {stage.title} | **{stage.status}** | {message} |")
     return lines
+
+
+def _summary(study: LawStudy) -> tuple[str, str, str, str]:
+    values = "; ".join(
+        f"{'c' if p.parameter in ('c', 'c2') else p.parameter}* = {p.value:.4g}"
+        f"{'' if p.confirmation is None else (' ✓' if p.confirmation.confirmed else ' ✗')}"
+        for p in study.critical
+    ) or "none"
+    verdict = "—" if study.floquet is None else (
+        study.floquet.stability.value if study.floquet.converged else study.floquet.status.code)
+    return (str(study.index), f"`{study.infix}`", values, verdict)
+
+
+def law_section(study: LawStudy, directory: str | Path) -> ReportSection:
+    """Draw one law's figures into ``directory`` and return its section of the report."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    figures = _figures(study, directory)
+    return ReportSection(lines=tuple(_law_section(study, figures, directory)),
+                         figures=tuple(path.name for path in figures.values()), summary=_summary(study))
+
+
+def refused_section(index: int, reason: str) -> ReportSection:
+    """The section of a law the analysis did not take (beyond the service's tree limits): why."""
+    reason = printable(reason).replace("|", "\\|")
+    return ReportSection(lines=(f"## Law {index}: not analysed", "", f"{reason}", ""),
+                         summary=(str(index), "(not analysed)", "—", "—"))
+
+
+def tongue_section(tongue: ArnoldTongue, directory: str | Path) -> ReportSection:
+    """Draw the Arnold tongue into ``directory`` and return its section of the report."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    path = save(draw_arnold_tongue(tongue, title="uncontrolled system: observed |ΔΩ|", threshold=TONGUE_THRESHOLD),
+                directory / "arnold-tongue.png")
+    return ReportSection(lines=("## The uncontrolled system", "", f"![Arnold tongue]({path.name})", "",
+                                f"*Arnold tongue: observed |ΔΩ| of the uncontrolled pair over detuning and coupling; "
+                                f"white: |ΔΩ| ≤ {TONGUE_THRESHOLD:g}; dashed: Adler's |Δω| = c.*", ""),
+                         figures=(path.name,))
 
 
 def write_report(
@@ -243,15 +355,39 @@ def write_report(
     title: str,
     tongue: ArnoldTongue | None = None,
 ) -> FrontReport:
-    """Write ``report.md`` and its figures into ``directory`` (created if missing)."""
+    """Write ``report.md`` and its figures into ``directory`` (created if missing).
+
+    The studies' sections (:func:`law_section`) and the tongue's (:func:`tongue_section`)
+    put together by :func:`assemble_report`.
+    """
+    directory = Path(directory)
+    sections = [law_section(study, directory) for study in studies]
+    front = () if tongue is None else (tongue_section(tongue, directory),)
+    return assemble_report(directory, problem, sections, title=title, front=front)
+
+
+def assemble_report(
+    directory: str | Path,
+    problem: Problem,
+    laws: Sequence[ReportSection],
+    *,
+    title: str,
+    front: Sequence[ReportSection] = (),
+) -> FrontReport:
+    """Write ``report.md`` into ``directory`` from the laws' sections and the front's (the tongue).
+
+    The figures the sections link must already be in ``directory``. ``title`` and the
+    problem's name are shown through :func:`~crystalbox.terminal.printable` (they may
+    come from a peer).
+    """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
     network = problem.network
+    name = printable(problem.name, max_chars=200).replace("`", "'")
     lines = [
-        f"# {title}",
+        f"# {printable(title, max_chars=300)}",
         "",
-        f"Problem `{problem.name}`: {network.size} van der Pol oscillators, ω = "
+        f"Problem `{name}`: {network.size} van der Pol oscillators, ω = "
         f"{', '.join(f'{w:.6g}' for w in network.omega)}, α = {', '.join(f'{a:g}' for a in network.alpha)}, "
         f"β = {', '.join(f'{b:g}' for b in network.beta)}, coupling c1 = {network.c1:g}, c2 = c = {network.c2:g}.",
         "",
@@ -263,28 +399,14 @@ def write_report(
         "| # | law | critical values | Floquet |",
         "|---|---|---|---|",
     ]
-    for study in studies:
-        values = "; ".join(
-            f"{'c' if p.parameter in ('c', 'c2') else p.parameter}* = {p.value:.4g}"
-            f"{'' if p.confirmation is None else (' ✓' if p.confirmation.confirmed else ' ✗')}"
-            for p in study.critical
-        ) or "none"
-        verdict = "—" if study.floquet is None else (
-            study.floquet.stability.value if study.floquet.converged else study.floquet.status.code)
-        lines.append(f"| {study.index} | `{study.infix}` | {values} | {verdict} |")
+    for section in laws:
+        if section.summary is not None:
+            lines.append("| " + " | ".join(section.summary) + " |")
     lines += ["", "(✓ confirmed, ✗ not confirmed by direct simulation)", ""]
-    if tongue is not None:
-        path = save(draw_arnold_tongue(tongue, title="uncontrolled system: observed |ΔΩ|",
-                                       threshold=TONGUE_THRESHOLD), directory / "arnold-tongue.png")
-        written.append(path)
-        lines += ["## The uncontrolled system", "",
-                  f"![Arnold tongue]({path.name})", "",
-                  f"*Arnold tongue: observed |ΔΩ| of the uncontrolled pair over detuning and coupling; white: "
-                  f"|ΔΩ| ≤ {TONGUE_THRESHOLD:g}; dashed: Adler's |Δω| = c.*", ""]
-    for study in studies:
-        figures = _figures(study, directory)
-        written.extend(figures.values())
-        lines += _law_section(study, figures, directory)
+    written: list[Path] = []
+    for section in (*front, *laws):
+        lines += section.lines
+        written.extend(directory / name for name in section.figures)
     path = directory / "report.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return FrontReport(path=path, figures=tuple(written))
@@ -293,14 +415,15 @@ def write_report(
 def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path | None) -> dict:
     """The ``/analysis`` log record of one law (schema in :mod:`crystalbox.io.runlog`)."""
     analysis = study.analysis
-    first = study.stages[0] if study.stages else None
+    unsuccessful = study.unsuccessful
     record: dict = {
         "run_id": run_id,
         "front_index": study.index,
         "source": source,
-        # The first stage (the averaging, or the closed form of a large network) decides
-        # whether there is an analysis at all; every stage's own status is in "stages".
-        "status": "ok" if analysis is not None else (str(first.status) if first is not None else "failed"),
+        # The averaging decides whether there is an analysis at all (else the first stage
+        # that failed or was skipped: the simplification, the closed form of a large
+        # network); every stage's own status is in "stages".
+        "status": "ok" if analysis is not None else (str(unsuccessful[0].status) if unsuccessful else "failed"),
         "message": "; ".join(f"{s.stage}: {s.status}: {s.message}" for s in study.unsuccessful) or None,
         "stages": [s.to_json() for s in study.stages],
         "law": {"tree": law_to_wire(study.law), "infix": to_infix(study.law)},
@@ -346,4 +469,15 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
     return record
 
 
+def refused_record(index: int, tree: Mapping[str, Any], reason: str, *, run_id: str, source: str,
+                   report: Path | None) -> dict:
+    """The ``/analysis`` record of a law the analysis did not take: its wire tree as received and why.
 
+    No infix: a tree beyond the limits may be too deep to print.
+    """
+    stage = {"stage": str(Stage.ADMISSION), "title": "the service's tree limits", "status": str(StageStatus.FAILED),
+             "message": reason, "seconds": 0.0}
+    wire = {"tokens": list(tree["tokens"]), "constants": dict(tree["constants"])}
+    return {"run_id": run_id, "front_index": index, "source": source, "status": str(StageStatus.FAILED),
+            "message": f"{Stage.ADMISSION}: {StageStatus.FAILED}: {reason}", "stages": [stage],
+            "law": {"tree": wire, "infix": ""}, "seconds": 0.0, "report": None if report is None else str(report)}

@@ -2,7 +2,7 @@
 
 For every law of a front, :func:`study_law` runs, in order:
 
-1. simplification and classification (:func:`analysis.prepare_law`) and averaging;
+1. simplification and classification (:func:`analysis.prepare_law`), then averaging;
 2. the equilibria of the averaged system and their stability at the nominal parameters;
 3. one-parameter continuation in the law's own constant (``k``), or in a gain ``γ`` on
    the law (``u → γ u``) when it has none, and in the coupling ``c``;
@@ -25,7 +25,9 @@ worker pool), so this module stays pure: results in, results out, progress throu
 callback. Every stage returns a :class:`StageResult` (status, message, value): a stage
 that fails for a law (an expression the averaging cannot treat, say) is a FAILED result
 carrying the error, the stages that do not depend on it go on, and :class:`LawStudy` is
-built once from the results.
+built once from the results. ``stage_started`` and ``stage_finished`` callbacks follow the
+stages as they run: the analysis service studies each law of a published front in a child
+process (:mod:`analysis.isolation`) and puts deadlines on them.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ from .engine import Engine, continue_equilibria
 from .floquet import FloquetResult, FloquetSettings, floquet
 from .network import OrderParameterComparison, compare_order_parameter
 from .parameters import GAIN, apply_parameter, continuation_parameters
+from .symbolic import PreparedLaw, prepare_law
 from .two_parameter import ContourData, contour_data, curves_of
 
 logger = logging.getLogger(__name__)
@@ -221,9 +224,10 @@ _STATUS_EXPLANATIONS = {
 
 
 class Stage(enum.StrEnum):
-    """The stages of :func:`study_law` (see the module docstring)."""
+    """The stages of :func:`study_law` (see the module docstring), and the service's own around them."""
 
-    ANALYSIS = "analysis"  # simplification, averaging and equilibria
+    SIMPLIFICATION = "simplification"  # folding, simplification and classification (sympy)
+    ANALYSIS = "analysis"  # averaging and equilibria
     SET_UP = "set_up"  # the averaged system with the continuation parameters
     LAW_CONTINUATION = "law_continuation"
     COUPLING_CONTINUATION = "coupling_continuation"
@@ -235,6 +239,10 @@ class Stage(enum.StrEnum):
     FLOQUET = "floquet"
     KURAMOTO = "kuramoto"
     ORDER_PARAMETER = "order_parameter"
+    # The analysis service's steps around a law's study (analysis.service, analysis.isolation):
+    ADMISSION = "admission"  # the law against the service's own tree limits
+    START = "start"  # the isolated process starting and opening its evaluator
+    REPORT = "report"  # the law's figures and report section
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -274,6 +282,29 @@ class StageResult(Generic[T]):
         return {"stage": str(self.stage), "title": self.title, "status": str(self.status),
                 "message": self.message or None, "seconds": self.seconds}
 
+    @classmethod
+    def from_json(cls, data: object) -> StageResult:
+        """A result without its value from :meth:`to_json` data, every field checked.
+
+        Raises
+        ------
+        ValueError
+            On anything but a map of the five keys with their types (a known stage and status).
+        """
+        if not isinstance(data, dict) or set(data) != {"stage", "title", "status", "message", "seconds"}:
+            raise ValueError("a stage result is a map of stage, title, status, message and seconds")
+        title, message, seconds = data["title"], data["message"], data["seconds"]
+        if not isinstance(title, str) or not (message is None or isinstance(message, str)):
+            raise ValueError("a stage result's title and message are strings")
+        if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
+            raise ValueError("a stage result's seconds are a finite number")
+        return cls(stage=Stage(data["stage"]), title=title[:_MAX_TITLE], status=StageStatus(data["status"]),
+                   message=(message or "")[:_MAX_MESSAGE], seconds=float(seconds))
+
+
+_MAX_TITLE = 300
+_MAX_MESSAGE = 2000
+
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class LawStudy:
@@ -301,7 +332,11 @@ class LawStudy:
         return next((s.value for s in self.stages if s.stage is stage and s.ok), None)
 
     def _family(self, stage: Stage) -> tuple[tuple[float, ContinuationResult], ...]:
-        return tuple(s.value for s in self.stages if s.stage is stage and s.ok)
+        return tuple(s.value for s in self.stages if s.stage is stage and s.ok and s.value is not None)
+
+    @property
+    def prepared(self) -> PreparedLaw | None:
+        return self._value(Stage.SIMPLIFICATION)
 
     @property
     def analysis(self) -> Analysis | None:
@@ -352,6 +387,19 @@ class LawStudy:
     def notes(self) -> tuple[str, ...]:
         """``"title: status: message"`` of every stage that failed or was skipped."""
         return tuple(f"{s.title}: {s.status}: {s.message}" for s in self.unsuccessful)
+
+
+def stopped_study(problem: Problem, law: ControlLaw, *, index: int, stages: Sequence[StageResult],
+                  seconds: float) -> LawStudy:
+    """The study of a law whose analysis stopped (a deadline, a crash): the stages it reported, no values.
+
+    ``stages`` are the results known (the last one usually the FAILED stage that was
+    running); the report shows the failed ones and the record lists them all.
+    """
+    parameter = law_parameter_of(law)
+    nominal = {parameter: law.constant_values.get(parameter, 1.0), COUPLING: float(problem.network.c2)}
+    return LawStudy(index=index, law=law, law_parameter=parameter, nominal=nominal,
+                    stages=tuple(replace(s, value=None) for s in stages), seconds=seconds)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -462,6 +510,8 @@ def study_law(
     evaluator: Evaluator | None = None,
     trajectory: TrajectoryFunction | None = None,
     progress: Progress | None = None,
+    stage_started: Callable[[Stage, str], None] | None = None,
+    stage_finished: Callable[[StageResult], None] | None = None,
 ) -> LawStudy:
     """Run every stage of the module docstring for one law.
 
@@ -481,6 +531,9 @@ def study_law(
         Simulates one law for the Kuramoto traces; None skips them.
     progress
         Receives one message per stage.
+    stage_started, stage_finished
+        Called with ``(stage, title)`` as a stage starts and with its result (a skipped
+        stage's too) as it ends.
 
     Returns
     -------
@@ -497,6 +550,8 @@ def study_law(
 
     def stage(which: Stage, title: str, compute: Callable[[], object]) -> StageResult:
         say(f"law {index} ({infix}): {title}")
+        if stage_started is not None:
+            stage_started(which, title)
         began = time.perf_counter()
         try:
             value = compute()
@@ -508,10 +563,14 @@ def study_law(
             result = StageResult(stage=which, title=title, status=StageStatus.OK, value=value,
                                  seconds=time.perf_counter() - began)
         stages.append(result)
+        if stage_finished is not None:
+            stage_finished(result)
         return result
 
     def skipped(which: Stage, title: str, why: str) -> None:
         stages.append(StageResult(stage=which, title=title, status=StageStatus.SKIPPED, message=why))
+        if stage_finished is not None:
+            stage_finished(stages[-1])
 
     def done(critical: Sequence[CriticalPoint] = ()) -> LawStudy:
         return LawStudy(index=index, law=law, law_parameter=parameter, nominal=nominal, stages=tuple(stages),
@@ -521,7 +580,14 @@ def study_law(
         _study_network(problem, law, trajectory, stage, skipped)
         return done()
 
-    analysis = stage(Stage.ANALYSIS, "simplification, averaging and equilibria", lambda: analyze(problem, law))
+    # Simplification is a stage of its own: sympy's time grows steeply with the tree, and
+    # the service gives it a deadline of its own.
+    prepared_law = stage(Stage.SIMPLIFICATION, "simplification and classification",
+                         lambda: prepare_law(law, problem))
+    if not prepared_law.ok:
+        return done()
+    analysis = stage(Stage.ANALYSIS, "averaging and equilibria",
+                     lambda: analyze(problem, law, prepared=prepared_law.value))
     if not analysis.ok:
         return done()
     names = (parameter, COUPLING) if problem.network.size >= 2 else (parameter,)

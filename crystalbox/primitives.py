@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import keyword
 import math
-import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -260,7 +259,25 @@ _check_registry(FUNCTIONS)
 
 PAPER_FUNCTION_SET: tuple[str, ...] = ("add", "mul", "neg", "sin", "cos", "exp")
 
-_IDENTIFIER = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+MAX_NAME_LENGTH = 64
+"""Longest sensor or constant name: names are printed in every law, report and log line."""
+
+
+def _name_problem(name: object) -> str | None:
+    """Why ``name`` cannot be a sensor or constant name, or None.
+
+    A name is printed as is wherever its law is (terminals, reports, logs): an ASCII
+    identifier of bounded length cannot carry a control character, an escape sequence,
+    a line break or a look-alike letter. (``str.isidentifier`` rather than a regular
+    expression: ``$`` would let a trailing newline through.)
+    """
+    if not isinstance(name, str):
+        return f"must be a string, got {type(name).__name__}"
+    if not (name.isascii() and name.isidentifier()):
+        return "must be an ASCII identifier (letters, digits, underscores)"
+    if len(name) > MAX_NAME_LENGTH:
+        return f"is longer than {MAX_NAME_LENGTH} characters"
+    return None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -276,10 +293,14 @@ class Primitives:
     constants
         Names of optimisable constants, e.g. ``("k",)``.
 
+    Sensor and constant names are ASCII identifiers of at most :data:`MAX_NAME_LENGTH`
+    characters, so that no law built from them can print a control character.
+
     Raises
     ------
     ConfigError
-        On an unknown function, a malformed or duplicate name.
+        On an unknown function, a malformed (not an ASCII identifier, too long) or
+        duplicate name.
     """
 
     functions: tuple[str, ...] = PAPER_FUNCTION_SET
@@ -291,12 +312,18 @@ class Primitives:
             if name not in FUNCTIONS:
                 raise ConfigError(f"unknown function {name!r}; known functions: {', '.join(FUNCTIONS)}")
         for name in self.sensors:
+            problem = _name_problem(name)
+            if problem is not None:
+                raise ConfigError(f"sensor {str(name)[:40]!r} {problem}")
             if not is_sensor_name(name):
                 raise ConfigError(f"sensor {name!r} must name a state component (x<i>, xdot<i>) or a mean field "
                                   "(X, Xdot, X_c<k>, Xdot_c<k>)")
         for name in self.constants:
-            if not _IDENTIFIER.match(name) or keyword.iskeyword(name):
-                raise ConfigError(f"constant name {name!r} must be a Python identifier")
+            problem = _name_problem(name)
+            if problem is not None:
+                raise ConfigError(f"constant name {str(name)[:40]!r} {problem}")
+            if keyword.iskeyword(name):
+                raise ConfigError(f"constant name {name!r} must be a Python identifier, not a keyword")
             if is_sensor_name(name) or name in FUNCTIONS:
                 raise ConfigError(f"constant name {name!r} clashes with a sensor or function name")
         names = self.functions + self.sensors + self.constants

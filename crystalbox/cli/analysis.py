@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
+import functools
 import json
 import logging
 import math
+import re
 import subprocess
 import sys
+import traceback
 from pathlib import Path
 
 from .common import (
@@ -22,6 +26,10 @@ from .common import (
 
 #: Seconds the analysis waits for the workers to return one problem's simulations.
 ANALYSIS_DISPATCH_TIMEOUT = 300.0
+
+#: What the analysis service's child processes use, imported once by the forkserver they
+#: are forked from (analysis.isolation), so that each law's process starts at once.
+_CHILD_PRELOAD = ("crystalbox.cli.analysis", "analysis.service", "workers", "workers.fast", "matplotlib.figure")
 
 
 def _crystalbox_engine():
@@ -45,6 +53,39 @@ def _point(text: str) -> dict[str, float]:
     if not text.strip():
         return {}
     return dict(constant_assignment(part) for part in text.split(","))
+
+
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return value
+
+
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _add_tree_limit_arguments(parser) -> None:
+    # The defaults are analysis.service.SERVICE_TREE_LIMITS, read when the command runs
+    # (parsing imports no service).
+    parser.add_argument("--max-nodes", type=_count(1), metavar="N",
+                        help="analyse only laws of at most N nodes; larger ones are reported, not analysed, whatever "
+                        "limits the publisher declares (default 256)")
+    parser.add_argument("--max-height", type=_count(0), metavar="H",
+                        help="the same for the tree's height (default 24)")
 
 
 def _range(text: str) -> tuple[float, float]:
@@ -93,19 +134,33 @@ def add_commands(commands) -> None:
                     help="run the direct simulations on the workers of the router at ENDPOINT")
     add_namespace_argument(an)
     an.add_argument("--json", action="store_true", help="print one JSON object instead of the report")
+    _add_tree_limit_arguments(an)
     an.set_defaults(handler=analyze_command)
 
     sv = commands.add_parser(
         "analysis-service", help="analyse the final fronts published on the bus",
         description="Serve crystalbox/front: every front a run (or `replay --publish`) publishes is analysed "
-        "as `crystalbox analyze RUN.mcap` would, the report written beside the run's log.",
+        "as `crystalbox analyze RUN.mcap` would. The service writes only under --out: each front into "
+        "DIR/<run id>/ (analysis/report.md with figures, and analysis.mcap; -2, -3, ... when taken), with "
+        "--once into DIR itself (DIR/analysis/, DIR/analysis.mcap). A publication's run log path is a label "
+        "only. Each law is analysed in a child process under --law-deadline; laws beyond --max-nodes or "
+        "--max-height are reported, not analysed.",
     )
     sv.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     sv.add_argument("--out", metavar="DIR", default="analysis",
-                    help="report directory for fronts that do not name their run log")
-    sv.add_argument("--once", action="store_true", help="exit after the first front")
+                    help="the service's output directory, the only place it writes (default: ./analysis)")
+    sv.add_argument("--once", action="store_true",
+                    help="take one front (other fronts get no receipt), write its analysis into DIR itself, exit")
+    sv.add_argument("--run-id", metavar="ID",
+                    help="take only the front of run ID (what `crystalbox run --analyze` asks of its service)")
     sv.add_argument("--quick", action="store_true", help="as for analyze")
     sv.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of a front")
+    sv.add_argument("--law-deadline", type=_seconds, default=600.0, metavar="S",
+                    help="seconds the analysis of one law (and the Arnold tongue) may take before its process is "
+                    "stopped and the law reported as failed (default 600)")
+    sv.add_argument("--simplification-deadline", type=_seconds, default=60.0, metavar="S",
+                    help="seconds the symbolic simplification of one law may take (default 60)")
+    _add_tree_limit_arguments(sv)
     sv.add_argument("--on-workers", action="store_true",
                     help="run the direct simulations on the workers of this router (a standing deployment); "
                     "default: the compiled kernel in this process")
@@ -150,21 +205,36 @@ def _trajectory(problem, law):
     return FastEvaluator(problem, flag_quenching=False).trajectory(law)
 
 
-def _service_settings(quick: bool, laws: int, *, engine=None):
-    from analysis.service import ServiceSettings
+def _service_settings(quick: bool, laws: int, *, engine=None, tree_limits=None, isolation=None):
+    """The analysis' settings; ``isolation`` None studies the laws in this process, without deadlines."""
+    from analysis.service import SERVICE_TREE_LIMITS, ServiceSettings
     from analysis.study import StudySettings
 
+    limits = tree_limits or SERVICE_TREE_LIMITS
     if not quick:
-        return ServiceSettings(study=StudySettings(engine=engine), max_laws=laws)
+        return ServiceSettings(study=StudySettings(engine=engine), max_laws=laws, tree_limits=limits,
+                               isolation=isolation)
     study = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None,
                           engine=engine)
-    return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, max_laws=laws)
+    return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, max_laws=laws, tree_limits=limits,
+                           isolation=isolation)
+
+
+def _tree_limits(args: argparse.Namespace):
+    from analysis.service import SERVICE_TREE_LIMITS
+
+    return dataclasses.replace(SERVICE_TREE_LIMITS, **{name: getattr(args, name) for name in ("max_nodes", "max_height")
+                                                       if getattr(args, name) is not None})
 
 
 def analyze_run_log(run_log: str | Path, *, report: str | Path | None = None, quick: bool = False, laws: int = 0,
-                    connect: str | None = None, namespace: str = "", as_json: bool = False) -> None:
-    """Study every law of a finished run's front; the report beside the log unless ``report`` is given."""
-    from analysis.report import analysis_record
+                    connect: str | None = None, namespace: str = "", as_json: bool = False,
+                    tree_limits=None) -> None:
+    """Study every law of a finished run's front; the report beside the log unless ``report`` is given.
+
+    The operator's own log: the laws are studied in this process (no deadlines; the
+    equilibria's integrations have their own bound), within ``tree_limits``.
+    """
     from analysis.service import REPORT_DIRECTORY, analyze_publication
     from coordinator import read_run_log
     from coordinator.replay import front_publication
@@ -174,18 +244,18 @@ def analyze_run_log(run_log: str | Path, *, report: str | Path | None = None, qu
 
     run_log = Path(run_log)
     publication = front_publication(read_run_log(run_log))
-    directory = Path(report) if report else run_log.parent / REPORT_DIRECTORY
+    # A --report given as a symlink is where the user means: resolved here, not replaced.
+    directory = Path(report).resolve() if report else run_log.parent / REPORT_DIRECTORY
     warm_up()
-    with _evaluator(connect, namespace) as evaluator:
-        result = analyze_publication(publication, directory, settings=_service_settings(quick, laws),
-                                     evaluator=evaluator, trajectory=_trajectory, progress=say,
-                                     log_path=run_log.parent / ANALYSIS_LOG_NAME)
+    result = analyze_publication(publication, directory, log_path=run_log.parent / ANALYSIS_LOG_NAME,
+                                 settings=_service_settings(quick, laws, tree_limits=tree_limits),
+                                 evaluator=functools.partial(_evaluator, connect, namespace), trajectory=_trajectory,
+                                 progress=say)
     if as_json:
-        print(json.dumps({"report": str(result.report.path), "log": str(result.log),
-                          "laws": [analysis_record(s, run_id=result.run_id, source="cli", report=result.report.path)
-                                   for s in result.studies]}, indent=1))
+        print(json.dumps({"report": str(result.report.path), "log": str(result.log), "laws": list(result.records)},
+                         indent=1))
     else:
-        print(f"{len(result.studies)} law(s) analysed in {result.seconds:.1f} s; report {result.report.path}, "
+        print(f"{len(result.records)} law(s) analysed in {result.seconds:.1f} s; report {result.report.path}, "
               f"log {result.log}")
 
 
@@ -196,7 +266,7 @@ def analyze_command(args: argparse.Namespace) -> int:
         if args.law or args.problem or args.continue_in:
             raise ConfigError("analyze RUN.mcap takes no --law, --problem or --continue (those analyse one law)")
         analyze_run_log(args.run_log, report=args.report, quick=args.quick, laws=args.laws, connect=args.connect,
-                        namespace=args.namespace, as_json=args.json)
+                        namespace=args.namespace, as_json=args.json, tree_limits=_tree_limits(args))
         return 0
     if not (args.law and args.problem):
         raise ConfigError("analyze needs RUN.mcap, or --law and --problem")
@@ -253,29 +323,44 @@ def _format_continuation(result) -> str:
 
 
 def analysis_service_command(args: argparse.Namespace) -> int:
-    from analysis.service import analyze_publication, report_directory
+    from analysis.isolation import Isolation, start_forkserver
+    from analysis.service import REPORT_DIRECTORY, analyze_publication, front_directory
     from analysis.service import serve as serve_analysis
     from workers.fast import warm_up
     from workers.service import default_worker_id
 
+    from ..errors import ConfigError
     from ..io.bus import Bus
+    from ..io.runlog import ANALYSIS_LOG_NAME
+    from ..terminal import printable
 
-    warm_up()
-    settings = _service_settings(args.quick, args.laws)
+    if args.run_id is not None and not re.fullmatch(r"[A-Za-z0-9_.-]{1,128}", args.run_id):
+        raise ConfigError(f"--run-id {args.run_id!r:.80}: a run id is 1 to 128 of A-Z a-z 0-9 _ . -")
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    isolation = Isolation(law_deadline=args.law_deadline, simplification_deadline=args.simplification_deadline,
+                          preload=_CHILD_PRELOAD)
+    start_forkserver(isolation.preload)  # the laws' processes fork from it: it imports their modules once, now
+    warm_up()  # compiles the kernel into the cache once, before any law's process needs it
+    settings = _service_settings(args.quick, args.laws, tree_limits=_tree_limits(args), isolation=isolation)
+    evaluator = functools.partial(_evaluator, args.connect if args.on_workers else None, args.namespace)
+    log = logging.getLogger(__name__)
 
     def handle(publication) -> None:
-        directory = report_directory(publication, Path(args.out))
+        run_id = printable(publication.run_id, max_chars=128)
         try:
-            with _evaluator(args.connect if args.on_workers else None, args.namespace) as evaluator:
-                analyze_publication(publication, directory, settings=settings, evaluator=evaluator,
-                                    trajectory=_trajectory, progress=say)
+            # Only under --out, never where the publication says its run log is.
+            front = out if args.once else front_directory(out, publication.run_id)
+            analyze_publication(publication, front / REPORT_DIRECTORY, log_path=front / ANALYSIS_LOG_NAME,
+                                settings=settings, evaluator=evaluator, trajectory=_trajectory, progress=say)
         except Exception as error:  # the service outlives a front it cannot analyse
-            logging.getLogger(__name__).exception("front of run %s not analysed", publication.run_id)
-            say(f"front of run {publication.run_id} not analysed: {error}")
+            log.error("front of run %s not analysed: %s", run_id,
+                      printable("".join(traceback.format_exception(error)), keep_newlines=True, max_chars=20_000))
+            say(f"front of run {run_id} not analysed: {printable(error)}")
 
     with Bus.client(args.connect) as bus:
-        serve_analysis(bus, handle, receiver=f"analysis-{default_worker_id()}",
-                       namespace=args.namespace, once=args.once)
+        serve_analysis(bus, handle, receiver=f"analysis-{default_worker_id()}", namespace=args.namespace,
+                       settings=settings, once=args.once, run_id=args.run_id)
     return 0
 
 
@@ -288,16 +373,23 @@ def validate_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def start_analysis_service(listen: str, laws: int, log: Path) -> subprocess.Popen:
+def start_analysis_service(listen: str, laws: int, log: Path, *, out: Path, run_id: str | None = None
+                           ) -> subprocess.Popen:
     """The analysis service as a child process, connecting to the run's embedded router.
 
-    Its output goes to ``log``, not to the terminal: the search's live display and final
-    table own the terminal until the run ends; :func:`finish_analysis` then relays it.
+    It takes one front (``--once``), only run ``run_id``'s when given, and writes its
+    analysis into ``out`` (the run directory: ``out/analysis/report.md``,
+    ``out/analysis.mcap``, where ``crystalbox analyze RUN.mcap`` writes too). Its output
+    goes to ``log``, not to the terminal: the search's live display and final table own
+    the terminal until the run ends; :func:`finish_analysis` then relays it.
     """
     from ..io.processes import start_crystalbox
 
     endpoint = listen.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
-    return start_crystalbox(["analysis-service", "--connect", endpoint, "--once", "--laws", str(laws)], log=log)
+    arguments = ["analysis-service", "--connect", endpoint, "--once", "--laws", str(laws), "--out", str(out)]
+    if run_id is not None:
+        arguments += ["--run-id", run_id]
+    return start_crystalbox(arguments, log=log)
 
 
 #: Seconds between two looks at the analysis service's log while it works.
@@ -314,7 +406,11 @@ def _relay(log: Path, offset: int, *, final: bool = False) -> int:
         return offset
     complete = data if final else data[: data.rfind(b"\n") + 1]
     if complete:
-        text = complete.decode("utf-8", errors="replace")
+        from ..terminal import printable
+
+        # The service filters what it prints; this filters whatever else reached its log.
+        text = printable(complete.decode("utf-8", errors="replace"), keep_newlines=True,
+                         max_chars=10 * len(complete) + 16)
         sys.stderr.write(text if text.endswith("\n") else text + "\n")  # a child cut short ends mid-line
         sys.stderr.flush()
     return offset + len(complete)

@@ -106,3 +106,25 @@ def test_settings_validate():
         EquilibriumSettings(tolerance=0.0)
     with pytest.raises(ValueError, match="amplitude_scales"):
         EquilibriumSettings(amplitude_scales=())
+
+
+def test_an_integration_whose_step_size_collapses_is_given_up_after_its_step_budget(sync_problem):
+    """``xdot0*exp(-xdot1)`` from the uncontrolled limit cycle: LSODA's step collapses near t = 0.1 and
+    ``crystalbox analyze`` ran for more than 15 minutes; now the integration stops at its step budget."""
+    import time
+
+    from analysis.equilibria import integrate_to_rest
+
+    system = average(sync_problem, law(sync_problem, "xdot0*exp(-xdot1)"))
+    settings = EquilibriumSettings(integration_max_steps=2000)
+    started = time.perf_counter()
+    end, note = integrate_to_rest(system, np.array([2.0, 2.0, 0.0]), settings)
+    assert time.perf_counter() - started < 30.0
+    assert note is not None and "given up after 2000 steps" in note and "no stationary state reached" in note
+    assert end.shape == (3,) and np.all(np.isfinite(end))
+    # find_equilibria reports it among its notes and goes on with the Newton starts.
+    search = find_equilibria(system, np.array([2.0, 2.0]), integration_starts=(np.array([2.0, 2.0, 0.0]),),
+                             settings=settings)
+    assert any("given up after 2000 steps" in n for n in search.notes) and search.newton_runs > 0
+    with pytest.raises(ValueError, match="integration_max_steps"):
+        EquilibriumSettings(integration_max_steps=0)
