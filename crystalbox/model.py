@@ -17,6 +17,8 @@ what a single electrode records from a large population.
 
 from __future__ import annotations
 
+import itertools
+import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -30,13 +32,23 @@ _MEAN_FIELD_PATTERN = re.compile(r"^(X|Xdot)(?:_c(0|[1-9][0-9]*))?$")
 # default value, so adding it kept the problem hash of every existing problem unchanged.
 WIRE_OMIT_DEFAULT = {"wire_omit_default": True}
 
+# The fields of OscillatorNetwork with one entry per oscillator, besides omega (which defines N).
+_PER_OSCILLATOR = ("alpha", "beta", "actuator", "x_initial", "xdot_initial")
+
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class OscillatorNetwork:
     """Parameters and initial state of N coupled van der Pol oscillators.
 
-    All sequences have length N (matrices N×N). The instance is immutable and hashable,
-    so it can key caches and be content-hashed.
+    All sequences have length N (matrices N×N) and every number is finite; construction
+    checks both, so that no array built from a network (the reference's vector field, the
+    workers' kernel) can be shorter than N, whoever sent the network. The instance is
+    immutable and hashable, so it can key caches and be content-hashed.
+
+    Raises
+    ------
+    ValueError
+        Naming the field whose length or value is wrong, and N.
     """
 
     omega: tuple[float, ...]
@@ -53,10 +65,29 @@ class OscillatorNetwork:
     clusters: tuple[int, ...] = field(default=(), metadata=WIRE_OMIT_DEFAULT)
 
     def __post_init__(self) -> None:
-        if self.clusters and (sum(self.clusters) != len(self.omega) or min(self.clusters) < 1):
+        size = len(self.omega)
+        if size < 1:
+            raise ValueError("OscillatorNetwork.omega must have one entry per oscillator, got none")
+        for name in _PER_OSCILLATOR:
+            length = len(getattr(self, name))
+            if length != size:
+                raise ValueError(f"OscillatorNetwork.{name} has {length} entries, but the network has "
+                                 f"N = {size} oscillators (omega): one per oscillator is needed")
+        for name in ("kappa", "epsilon"):
+            matrix = getattr(self, name)
+            rows = [len(row) for row in matrix]
+            if len(rows) != size or any(length != size for length in rows):
+                shape = f"{len(rows)} rows of {sorted(set(rows)) or [0]} entries"
+                raise ValueError(f"OscillatorNetwork.{name} must be N × N = {size} × {size}, got {shape}"[:300])
+        numbers = {name: getattr(self, name) for name in _PER_OSCILLATOR + ("omega",)}
+        numbers.update(c1=(self.c1,), c2=(self.c2,), kappa=itertools.chain.from_iterable(self.kappa),
+                       epsilon=itertools.chain.from_iterable(self.epsilon))
+        for name, values in numbers.items():
+            if not all(map(math.isfinite, values)):
+                raise ValueError(f"OscillatorNetwork.{name} must be finite, got a NaN or an infinity")
+        if self.clusters and (sum(self.clusters) != size or min(self.clusters) < 1):
             raise ValueError(
-                f"OscillatorNetwork.clusters must be positive sizes summing to N = {len(self.omega)}, "
-                f"got {self.clusters}"
+                f"OscillatorNetwork.clusters must be positive sizes summing to N = {size}, got {self.clusters}"[:300]
             )
 
     def cluster_members(self, cluster: int) -> range:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from .expression import TreeLimits
 from .frequency import MeasureSettings
-from .model import OscillatorNetwork
+from .model import OscillatorNetwork, sensor_weights
 from .primitives import Primitives
 from .simulation import KernelSettings, SimulationSettings
 
@@ -56,6 +56,14 @@ class Objectives:
 
     costs: tuple[CostKind, ...] = (CostKind.ABS_FREQ_DIFF, CostKind.LENGTH)
     penalty: float = 1000.0
+
+    def __post_init__(self) -> None:
+        if not self.costs:
+            raise ValueError("Objectives.costs must name at least one cost")
+        if len(set(self.costs)) != len(self.costs):
+            raise ValueError(f"Objectives.costs must not repeat a cost, got {[str(c) for c in self.costs]}")
+        if not math.isfinite(self.penalty):
+            raise ValueError(f"Objectives.penalty must be finite, got {self.penalty!r}")
 
     @property
     def needs_trajectory(self) -> bool:
@@ -112,7 +120,19 @@ class ConstantFit:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class Problem:
-    """A controlled network, what laws may read, how they are simulated and scored."""
+    """A controlled network, what laws may read, how they are simulated and scored.
+
+    Each part checks itself (:class:`~crystalbox.model.OscillatorNetwork` its lengths,
+    :class:`~crystalbox.simulation.SimulationSettings` its window and budget, ...); the
+    problem checks what joins them: every sensor reads a component or cluster this network
+    has, the measure's fractions leave samples to measure, the tree limits are positive.
+    A problem received from a peer is therefore consistent before any array is built from it.
+
+    Raises
+    ------
+    ValueError
+        Naming the field (``primitives.sensors[i]``, ``measure.transient_fraction``, ...).
+    """
 
     name: str
     network: OscillatorNetwork
@@ -125,3 +145,25 @@ class Problem:
     # NONE by default: scoring given laws (``crystalbox evaluate``, the paper's tables)
     # keeps their constants; the GP search sets it from ``[gp]`` (config.search_problem).
     constant_fit: ConstantFit = ConstantFit()
+
+    def __post_init__(self) -> None:
+        for i, name in enumerate(self.primitives.sensors):
+            try:
+                sensor_weights(name, self.network)
+            except ValueError as error:
+                raise ValueError(f"Problem.primitives.sensors[{i}]: {error}") from None
+        measure = self.measure
+        # The kernel indexes samples from these fractions: outside them it would read past the samples.
+        for name, inside, interval in (("transient_fraction", lambda v: 0 <= v < 1, "[0, 1)"),
+                                       ("amplitude_window_fraction", lambda v: 0 < v <= 1, "(0, 1]"),
+                                       ("quench_fraction", lambda v: 0 <= v < 1, "[0, 1)")):
+            value = getattr(measure, name)
+            if not inside(value):
+                raise ValueError(f"Problem.measure.{name} must be in {interval}, got {value!r}")
+        if not (math.isfinite(measure.amplitude_threshold) and measure.amplitude_threshold >= 0):
+            raise ValueError(f"Problem.measure.amplitude_threshold must be finite and >= 0, "
+                             f"got {measure.amplitude_threshold!r}")
+        for name, minimum in (("max_nodes", 1), ("max_height", 0), ("max_bytes", 1)):
+            value = getattr(self.limits, name)
+            if value < minimum:
+                raise ValueError(f"Problem.limits.{name} must be >= {minimum}, got {value}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import enum
 import math
+import numbers
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -70,6 +71,13 @@ class SimulationSettings:
         Step size below which the candidate is given up (``step_collapse``).
     max_abs_state
         Bound on every state component (``state_bound``).
+
+    Raises
+    ------
+    ValueError
+        Naming the field: a window that is not finite and increasing, fewer than 2
+        samples, tolerances or a minimum step that are not finite and positive (the
+        minimum step may be 0), a step budget below 1, a state bound that is not > 0.
     """
 
     t_start: float = 0.0
@@ -81,6 +89,20 @@ class SimulationSettings:
     max_steps: int = 500_000
     min_step: float = 1e-6
     max_abs_state: float = 1e6
+
+    def __post_init__(self) -> None:
+        for name in ("t_start", "t_end"):
+            _check_number(self, name, finite=True)
+        if not self.t_end > self.t_start:
+            raise ValueError(f"SimulationSettings.t_end must be > t_start = {self.t_start!r}, got {self.t_end!r}")
+        _check_integer(self, "n_samples", 2)  # the kernel reads the first and the last sample
+        _check_integer(self, "max_steps", 1)
+        for name in ("rtol", "atol"):
+            _check_number(self, name, finite=True, positive=True)
+        _check_number(self, "min_step", finite=True)
+        if self.min_step < 0:
+            raise ValueError(f"SimulationSettings.min_step must be >= 0, got {self.min_step!r}")
+        _check_number(self, "max_abs_state", positive=True)
 
     def sample_times(self) -> np.ndarray:
         return np.linspace(self.t_start, self.t_end, self.n_samples)
@@ -97,6 +119,31 @@ class KernelSettings:
 
     rtol: float = 1e-6
     atol: float = 1e-9
+
+    def __post_init__(self) -> None:
+        for name in ("rtol", "atol"):
+            _check_number(self, name, finite=True, positive=True)
+
+
+def _check_number(settings: object, name: str, *, finite: bool = False, positive: bool = False) -> None:
+    """Raise ValueError naming ``settings.name`` unless it is a number (finite, > 0 as asked)."""
+    value = getattr(settings, name)
+    where = f"{type(settings).__name__}.{name}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{where} must be a number, got {type(value).__name__}")
+    if math.isnan(value) or (finite and math.isinf(value)):
+        raise ValueError(f"{where} must be finite, got {value!r}")
+    if positive and not value > 0:
+        raise ValueError(f"{where} must be > 0, got {value!r}")
+
+
+def _check_integer(settings: object, name: str, minimum: int) -> None:
+    value = getattr(settings, name)
+    where = f"{type(settings).__name__}.{name}"
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise ValueError(f"{where} must be an integer, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"{where} must be >= {minimum}, got {value}")
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)

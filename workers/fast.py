@@ -27,6 +27,7 @@ from crystalbox import (
     SimulationSettings,
     vector_field_coefficients,
 )
+from crystalbox.errors import CrystalboxError
 from crystalbox.evaluation import UNCONTROLLED, score_measurements, score_trajectory
 from crystalbox.frequency import amplitude_window_start, transient_start
 from crystalbox.model import sensor_readout
@@ -194,6 +195,186 @@ def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int], state_
     )
 
 
+# --- the kernel's edge ---------------------------------------------------------------------
+# The compiled kernel indexes its arrays without bounds checks (numba's default): an array
+# shorter than the network says, an index past the state, or a program that pops more than
+# it pushed would read and write past the buffers. Every call goes through these plain
+# checks first (not ``assert``: they must hold under ``python -O`` too), so that memory
+# safety never depends on who built the problem. They cost microseconds per call.
+
+
+class KernelInputError(CrystalboxError, ValueError):
+    """An argument of the compiled kernel has the wrong type, dtype, shape or index range."""
+
+
+# Stack effect of each opcode as the kernel runs it: a leaf pushes, a unary case reads the
+# top, any other case pops two and pushes one (workers.kernel.dispatch_source).
+_OPERANDS = np.full(1 + max([kernel.OP_SENSOR, kernel.OP_CONST, kernel.OP_READING]
+                            + [f.opcode for f in FUNCTIONS.values()]), -1, dtype=np.int64)
+_OPERANDS[[kernel.OP_SENSOR, kernel.OP_CONST, kernel.OP_READING]] = 0
+for _function in FUNCTIONS.values():
+    _OPERANDS[_function.opcode] = 1 if _function.arity == 1 else 2
+del _function
+_OPERANDS.setflags(write=False)
+_INT64_MAX = 2**63 - 1
+
+
+def _require(condition: object, message: str) -> None:
+    if not condition:
+        raise KernelInputError(message)
+
+
+def _check_array(value: object, name: str, dtype: type, shape: tuple[int | None, ...]) -> np.ndarray:
+    """``value`` as the kernel needs it: a numpy array of ``dtype`` and ``shape`` (None: any length)."""
+    _require(isinstance(value, np.ndarray), f"kernel argument {name} must be a numpy array, got {type(value).__name__}")
+    _require(value.dtype == dtype, f"kernel argument {name} must be {np.dtype(dtype)}, got {value.dtype}")
+    _require(value.ndim == len(shape) and all(want is None or got == want for got, want in zip(value.shape, shape)),
+             f"kernel argument {name} must have shape {shape}, got {value.shape}")
+    return value
+
+
+def _check_indices(values: np.ndarray, name: str, upper: int) -> None:
+    _require(values.size == 0 or (int(values.min()) >= 0 and int(values.max()) < upper),
+             f"kernel argument {name} holds an index outside [0, {upper})")
+
+
+def _check_pointers(pointers: np.ndarray, name: str, rows: int, total: int) -> None:
+    """CSR row pointers: ``rows + 1`` of them, from 0, non-decreasing, ending at ``total``."""
+    _check_array(pointers, name, np.int64, (rows + 1,))
+    _require(pointers[0] == 0 and pointers[-1] == total and bool(np.all(np.diff(pointers) >= 0)),
+             f"kernel argument {name} must rise from 0 to {total}")
+
+
+def _check_scalar(value: object, name: str, kind: type) -> None:
+    if kind is bool:
+        _require(isinstance(value, (bool, np.bool_)), f"kernel argument {name} must be a boolean")
+    elif kind is int:
+        _require(isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+                 and 0 <= value <= _INT64_MAX, f"kernel argument {name} must be an integer in [0, 2^63)")
+    else:
+        _require(isinstance(value, (float, int, np.floating, np.integer)) and not isinstance(value, (bool, np.bool_)),
+                 f"kernel argument {name} must be a number")
+
+
+def _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                  n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                  sensor_ptr, sensor_idx, sensor_w) -> int:
+    """The arguments that :func:`kernel.integrate` and :func:`kernel.evaluate_batch` share; the reading count."""
+    _check_scalar(n, "n", int)
+    _require(n >= 1, "kernel argument n must be >= 1")
+    dim = 2 * n
+    _check_array(y0, "y0", np.float64, (dim,))
+    _check_array(t_samples, "t_samples", np.float64, (None,))
+    _require(t_samples.shape[0] >= 2, "kernel argument t_samples must hold at least 2 sample times")
+    for name, value in (("rtol", rtol), ("atol", atol), ("min_step", min_step), ("max_abs_state", max_abs_state)):
+        _check_scalar(value, name, float)
+    _check_scalar(max_steps, "max_steps", int)
+    _check_scalar(sparse, "sparse", bool)
+    if not sparse:  # the sparse form does not read the dense matrix
+        _check_array(linear, "linear", np.float64, (n, dim))
+    for name, value in (("alpha", alpha), ("alpha_beta", alpha_beta), ("actuator", actuator)):
+        _check_array(value, name, np.float64, (n,))
+    _check_array(uniform, "uniform", np.float64, (2,))
+    _check_array(col_idx, "col_idx", np.int64, (None,))
+    _check_array(values, "values", np.float64, (col_idx.shape[0],))
+    _check_pointers(row_ptr, "row_ptr", n, col_idx.shape[0])
+    _check_indices(col_idx, "col_idx", dim)
+    _check_array(sensor_idx, "sensor_idx", np.int64, (None,))
+    _check_array(sensor_w, "sensor_w", np.float64, (sensor_idx.shape[0],))
+    _check_array(sensor_ptr, "sensor_ptr", np.int64, (None,))
+    _require(sensor_ptr.shape[0] >= 1, "kernel argument sensor_ptr must hold at least one pointer")
+    _check_pointers(sensor_ptr, "sensor_ptr", sensor_ptr.shape[0] - 1, sensor_idx.shape[0])
+    _check_indices(sensor_idx, "sensor_idx", dim)
+    return sensor_ptr.shape[0] - 1
+
+
+def _check_programs(ops, args, program_offsets, constants, constant_offsets, dim: int, readings: int) -> None:
+    """Every program well formed: known opcodes, never popping an empty stack, one value left, indices in range."""
+    _check_array(ops, "ops", np.int64, (None,))
+    _check_array(args, "args", np.int64, (ops.shape[0],))
+    _check_array(program_offsets, "program_offsets", np.int64, (None,))
+    count = program_offsets.shape[0] - 1
+    _require(count >= 0, "kernel argument program_offsets must hold at least one offset")
+    _check_pointers(program_offsets, "program_offsets", count, ops.shape[0])
+    _check_array(constants, "constants", np.float64, (None,))
+    _check_pointers(constant_offsets, "constant_offsets", count, constants.shape[0])
+    if count == 0:
+        return
+    lengths = np.diff(program_offsets)
+    _require(bool(np.all(lengths >= 1)), "kernel argument ops holds an empty program")
+    _require(int(ops.min()) >= 0 and int(ops.max()) < _OPERANDS.shape[0] and bool(np.all(_OPERANDS[ops] >= 0)),
+             "kernel argument ops holds an unknown opcode")
+    operands = _OPERANDS[ops]
+    change = 1 - operands  # a leaf pushes one value; an operation pops its operands and pushes one
+    after = np.cumsum(change)
+    starts = program_offsets[:-1]
+    base = np.where(starts > 0, after[np.maximum(starts - 1, 0)], 0)
+    owner = np.repeat(np.arange(count), lengths)
+    depth_after = after - base[owner]
+    _require(bool(np.all(depth_after - change >= operands)), "kernel argument ops: a program pops an empty stack")
+    _require(bool(np.all(depth_after[program_offsets[1:] - 1] == 1)),
+             "kernel argument ops: a program does not leave exactly one value")
+    sensors = ops == kernel.OP_SENSOR
+    _check_indices(args[sensors], "args (sensor)", dim)
+    _check_indices(args[ops == kernel.OP_READING], "args (reading)", readings)
+    constant = ops == kernel.OP_CONST
+    available = np.diff(constant_offsets)[owner[constant]]
+    _require(bool(np.all((args[constant] >= 0) & (args[constant] < available))),
+             "kernel argument args (constant) indexes past its program's constants")
+
+
+def check_evaluate_batch(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                         n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                         sensor_ptr, sensor_idx, sensor_w,
+                         ops, args, program_offsets, constants, constant_offsets,
+                         robust, transient_start, amplitude_threshold, window_start,
+                         status, steps, rhs_calls, omega, amplitude) -> None:
+    """Check the arguments of :func:`workers.kernel.evaluate_batch`, in its order, before it runs.
+
+    Raises
+    ------
+    KernelInputError
+        Naming the first argument whose type, dtype, shape or indices would let the
+        kernel read or write outside an array.
+    """
+    readings = _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                             n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                             sensor_ptr, sensor_idx, sensor_w)
+    _check_programs(ops, args, program_offsets, constants, constant_offsets, 2 * n, readings)
+    count = program_offsets.shape[0] - 1
+    n_samples = t_samples.shape[0]
+    _check_scalar(robust, "robust", bool)
+    _check_scalar(amplitude_threshold, "amplitude_threshold", float)
+    for name, value in (("transient_start", transient_start), ("window_start", window_start)):
+        _check_scalar(value, name, int)
+        _require(value < n_samples, f"kernel argument {name} must be < n_samples = {n_samples}, got {value}")
+    for name, value in (("status", status), ("steps", steps), ("rhs_calls", rhs_calls)):
+        _check_array(value, name, np.int64, (count,))
+    for name, value in (("omega", omega), ("amplitude", amplitude)):
+        _check_array(value, name, np.float64, (count, n))
+
+
+def check_integrate(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                    n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                    sensor_ptr, sensor_idx, sensor_w, ops, args, constants, positions) -> None:
+    """Check the arguments of :func:`workers.kernel.integrate`, in its order, before it runs.
+
+    Raises
+    ------
+    KernelInputError
+        As :func:`check_evaluate_batch`.
+    """
+    readings = _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                             n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                             sensor_ptr, sensor_idx, sensor_w)
+    _check_array(ops, "ops", np.int64, (None,))
+    _check_array(constants, "constants", np.float64, (None,))
+    _check_programs(ops, args, np.array([0, ops.shape[0]], dtype=np.int64), constants,
+                    np.array([0, constants.shape[0]], dtype=np.int64), 2 * n, readings)
+    _check_array(positions, "positions", np.float64, (t_samples.shape[0], None))
+    _require(1 <= positions.shape[1] <= 2 * n, f"kernel argument positions must have 1 to {2 * n} columns")
+
+
 class FastEvaluator:
     """Scores laws on one problem with the compiled kernel.
 
@@ -258,11 +439,13 @@ class FastEvaluator:
         rhs_calls = np.empty(count, dtype=np.int64)
         omega = np.empty((count, size))
         amplitude = np.empty((count, size))
-        kernel.evaluate_batch(
+        arguments = (
             self._y0, self._t_samples, *self._budget, *self._network_arrays,
             ops, args, program_offsets, constants, constant_offsets, *self._measure,
             status, steps, rhs_calls, omega, amplitude,
         )
+        check_evaluate_batch(*arguments)
+        kernel.evaluate_batch(*arguments)
         return [(int(status[b]), int(steps[b]), int(rhs_calls[b]), omega[b], amplitude[b]) for b in range(count)]
 
     def _score(self, law: ControlLaw, result: tuple) -> Evaluation:
@@ -301,13 +484,15 @@ class FastEvaluator:
             not reached are NaN, and ``t_reached`` is the last sample time reached (the
             kernel does not report the exact time of the failing step).
         """
-        program = compile_program(law, self._positions, self._state_size)
+        return self._trajectory_of(compile_program(law, self._positions, self._state_size))
+
+    def _trajectory_of(self, program: Program) -> Trajectory:
         size = self.problem.network.size
         states = np.empty((len(self._t_samples), 2 * size))
-        code, steps, rhs_calls = kernel.integrate(
-            self._y0, self._t_samples, *self._budget, *self._network_arrays,
-            program.ops, program.args, program.constants, states,
-        )
+        arguments = (self._y0, self._t_samples, *self._budget, *self._network_arrays,
+                     program.ops, program.args, program.constants, states)
+        check_integrate(*arguments)
+        code, steps, rhs_calls = kernel.integrate(*arguments)
         status = STATUS_BY_CODE[code]
         finite = np.all(np.isfinite(states), axis=1)
         if status.ok and not finite.all():  # as the reference: a non-finite sample is a failure

@@ -1,15 +1,23 @@
 """The worker process: serve evaluation requests from the bus until told to stop.
 
-One worker process is single-threaded: Zenoh's callback only queues each query, and
-the main thread decodes, fetches the problem (once per hash, from whoever dispatches
-it, then cached), evaluates and replies. A malformed request, one of an unknown
-protocol version, an unknown problem or an invalid law gets an :class:`ErrorReply` and
-a log line, and the worker keeps serving. SIGTERM or Ctrl-C withdraws the liveliness
-token first, finishes the request in hand, drops the queued ones and closes the session.
+One worker process evaluates one request at a time. Zenoh's callback only queues each
+query; the main thread takes them in turn and hands each to the evaluation thread,
+which decodes it, fetches the problem (once per hash, from whoever dispatches it, then
+cached), evaluates and answers, while the main thread stays free for signals. A
+malformed request, one of an unknown protocol version, an unknown problem, a problem
+that is invalid or beyond the worker's limits (:class:`~crystalbox.io.limits.WorkerLimits`)
+or an invalid law gets an :class:`ErrorReply` and a log line, and the worker keeps serving.
+
+SIGTERM or Ctrl-C withdraws the liveliness token first, gives the request in hand
+:data:`STOP_GRACE` seconds to finish (a second signal cuts that short), then abandons it
+unanswered (the dispatcher sends it elsewhere), drops the queued ones and closes the
+session: a worker stops within seconds even in the middle of a long evaluation.
 
 Started as ``crystalbox worker --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]``
 (``crystalbox --bus-config FILE worker ...`` for TLS or user/password; the default is the
 file named by ``$CRYSTALBOX_BUS_CONFIG``); a worker waiting for its router logs every 10 s.
+With ``--procs N`` a :class:`~crystalbox.io.processes.Supervisor` keeps N worker processes
+running, restarting any that dies.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ import signal
 import socket
 import threading
 import time
+import typing
 from collections.abc import Callable, Sequence
 
 from crystalbox import Evaluation, Problem
@@ -36,10 +45,12 @@ from crystalbox.io.bus import (
     Incoming,
     bus_settings_from_env,
 )
-from crystalbox.errors import ProtocolError
+from crystalbox.errors import CrystalboxError, ProtocolError
 from crystalbox.evaluation import costs_of
+from crystalbox.terminal import printable
 from crystalbox.io.keys import check_worker_id, eval_key, problem_key, worker_token_key
-from crystalbox.io.processes import start_crystalbox, stop_processes
+from crystalbox.io.limits import LimitExceeded, WorkerLimits
+from crystalbox.io.processes import RestartPolicy, Supervisor
 from crystalbox.io.protocol import (
     CandidateResult,
     ErrorCode,
@@ -57,6 +68,8 @@ logger = logging.getLogger(__name__)
 FETCH_TIMEOUT = 5.0
 UNKNOWN_PROBLEM_RETRY = 2.0  # seconds before a hash that could not be fetched is asked for again
 CACHED_PROBLEMS = 8
+REJECTED_PROBLEMS = 64  # refusals remembered by hash: a problem is its content, so a refusal stands
+STOP_GRACE = 3.0  # seconds the request in hand may still take after SIGTERM
 
 Evaluator = Callable[[Sequence], list[Evaluation]]
 
@@ -99,47 +112,105 @@ EVALUATORS: dict[str, Callable[[Problem], Evaluator]] = {
 }
 
 
-class ProblemCache:
-    """Problems (and their evaluators) by hash, fetched on first use; bounded, LRU."""
+class ProblemUnavailable(CrystalboxError):
+    """The problem a request names cannot be evaluated here; ``code`` and ``message`` are the reply's."""
 
-    def __init__(self, fetch: Callable[[str], list[bytes]], make_evaluator: Callable[[Problem], Evaluator]) -> None:
+    def __init__(self, code: ErrorCode, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class ProblemCache:
+    """Problems (and their evaluators) by hash, fetched on first use, checked against the worker's limits; LRU.
+
+    Parameters
+    ----------
+    fetch
+        ``hash -> payloads`` of whoever answers at the problem's key.
+    make_evaluator
+        Builds the evaluator of an accepted problem.
+    limits
+        What this worker accepts (:class:`~crystalbox.io.limits.WorkerLimits`).
+    """
+
+    def __init__(self, fetch: Callable[[str], list[bytes]], make_evaluator: Callable[[Problem], Evaluator],
+                 limits: WorkerLimits = WorkerLimits()) -> None:
         self._fetch = fetch
         self._make = make_evaluator
+        self.limits = limits
         self._entries: collections.OrderedDict[str, tuple[Problem, Evaluator]] = collections.OrderedDict()
-        self._failed: dict[str, float] = {}
+        self._rejected: collections.OrderedDict[str, str] = collections.OrderedDict()
+        self._failed: dict[str, tuple[float, ErrorCode, str]] = {}
 
-    def get(self, problem_hash: str) -> tuple[Problem, Evaluator] | None:
-        """The problem and its evaluator, or None if nobody serves a valid one."""
+    def get(self, problem_hash: str) -> tuple[Problem, Evaluator]:
+        """The problem and its evaluator.
+
+        Raises
+        ------
+        ProblemUnavailable
+            ``UNKNOWN_PROBLEM`` if nobody serves it (asked again after
+            :data:`UNKNOWN_PROBLEM_RETRY` s), ``PROBLEM_REJECTED`` if what is served is
+            invalid or beyond the limits (the message names the field, its value and the limit).
+        """
         if problem_hash in self._entries:
             self._entries.move_to_end(problem_hash)
             return self._entries[problem_hash]
-        if self._failed.get(problem_hash, 0.0) > time.monotonic():
-            return None
+        if problem_hash in self._rejected:
+            raise ProblemUnavailable(ErrorCode.PROBLEM_REJECTED, self._rejected[problem_hash])
+        until, code, message = self._failed.get(problem_hash, (0.0, ErrorCode.UNKNOWN_PROBLEM, ""))
+        if until > time.monotonic():
+            raise ProblemUnavailable(code, message)
+        invalid: list[str] = []
         for payload in self._fetch(problem_hash):
             try:
                 announcement = ProblemAnnouncement.from_bytes(payload)
             except ProtocolError as error:
                 logger.warning("ignoring an invalid announcement of problem %s: %s", problem_hash[:12], error)
+                invalid.append(str(error))
                 continue
             if announcement.problem_hash != problem_hash:
                 logger.warning("ignoring an announcement of %s asked for %s", announcement.problem_hash[:12],
                                problem_hash[:12])
                 continue
-            entry = (announcement.problem, self._make(announcement.problem))
-            self._entries[problem_hash] = entry
-            while len(self._entries) > CACHED_PROBLEMS:
-                self._entries.popitem(last=False)
-            logger.info("fetched problem %s (%s)", problem_hash[:12], announcement.problem.name)
-            return entry
-        self._failed = {h: t for h, t in self._failed.items() if t > time.monotonic()}
-        self._failed[problem_hash] = time.monotonic() + UNKNOWN_PROBLEM_RETRY
-        return None
+            return self._admit(problem_hash, announcement.problem)
+        if invalid:
+            code, message = ErrorCode.PROBLEM_REJECTED, f"announced problem {problem_hash[:12]} refused: {invalid[0]}"
+        else:
+            code, message = ErrorCode.UNKNOWN_PROBLEM, f"nobody serves problem {problem_hash} at its key"
+        self._failed = {h: entry for h, entry in self._failed.items() if entry[0] > time.monotonic()}
+        self._failed[problem_hash] = (time.monotonic() + UNKNOWN_PROBLEM_RETRY, code, message)
+        raise ProblemUnavailable(code, message)
+
+    def _admit(self, problem_hash: str, problem: Problem) -> tuple[Problem, Evaluator]:
+        named = f"problem {problem_hash[:12]} ({printable(problem.name, max_chars=60)})"
+        try:
+            self.limits.check(problem)  # before anything of the problem's size is allocated
+            entry = (problem, self._make(problem))
+        except LimitExceeded as error:
+            self._reject(problem_hash, f"{named}: {error}")
+        except MemoryError:
+            self._reject(problem_hash, f"{named} needs more memory than this host can allocate; lower its limits "
+                         "(crystalbox worker --max-memory)")
+        self._entries[problem_hash] = entry
+        while len(self._entries) > CACHED_PROBLEMS:
+            self._entries.popitem(last=False)
+        logger.info("fetched %s", named)
+        return entry
+
+    def _reject(self, problem_hash: str, message: str) -> typing.NoReturn:
+        logger.warning("rejecting %s", message)
+        self._rejected[problem_hash] = message
+        while len(self._rejected) > REJECTED_PROBLEMS:
+            self._rejected.popitem(last=False)
+        raise ProblemUnavailable(ErrorCode.PROBLEM_REJECTED, message)
 
 
 def handle_request(payload: bytes | None, *, worker: str, problems: ProblemCache) -> bytes:
     """Answer one request payload: an :class:`EvaluationResult` or an :class:`ErrorReply` (bytes).
 
-    Never raises for anything in the payload.
+    Never raises for anything in the payload or the problem it names: a bug or exhausted
+    memory while evaluating is an ``INTERNAL`` error reply (and a trace in the log).
     """
     started = time.perf_counter()
 
@@ -153,25 +224,78 @@ def handle_request(payload: bytes | None, *, worker: str, problems: ProblemCache
         return refuse(-1, ErrorCode.UNKNOWN_VERSION, str(error))
     except ProtocolError as error:
         return refuse(-1, ErrorCode.MALFORMED, str(error))
-    entry = problems.get(request.problem_hash)
-    if entry is None:
-        return refuse(request.request_id, ErrorCode.UNKNOWN_PROBLEM,
-                      f"nobody serves problem {request.problem_hash} at its key")
-    problem, evaluate = entry
     try:
-        laws = request.laws(problem)
-    except ProtocolError as error:
-        return refuse(request.request_id, ErrorCode.INVALID_LAW, str(error))
-    try:
+        try:
+            problem, evaluate = problems.get(request.problem_hash)
+        except ProblemUnavailable as error:
+            return refuse(request.request_id, error.code, error.message)
+        try:
+            laws = request.laws(problem, problems.limits.tree_limits(problem.limits))
+        except ProtocolError as error:
+            return refuse(request.request_id, ErrorCode.INVALID_LAW, str(error))
         evaluations = evaluate(laws)
-    except Exception as error:  # an evaluator bug: answer, log the trace, keep serving
-        logger.exception("evaluating request %s failed", request.request_id)
+        results = tuple(CandidateResult.of(c.task_id, e)
+                        for c, e in zip(request.candidates, evaluations, strict=True))
+        return EvaluationResult(
+            request_id=request.request_id, problem_hash=request.problem_hash, worker=worker,
+            duration=time.perf_counter() - started, results=results,
+        ).to_bytes()
+    except Exception as error:  # an evaluator bug or exhausted memory: answer, log the trace, keep serving
+        logger.exception("answering request %s failed", request.request_id)
         return refuse(request.request_id, ErrorCode.INTERNAL, f"{type(error).__name__}: {error}")
-    results = tuple(CandidateResult.of(c.task_id, e) for c, e in zip(request.candidates, evaluations, strict=True))
-    return EvaluationResult(
-        request_id=request.request_id, problem_hash=request.problem_hash, worker=worker,
-        duration=time.perf_counter() - started, results=results,
-    ).to_bytes()
+
+
+class _EvaluationThread:
+    """The thread that answers requests, so that the main thread stays free to handle signals.
+
+    The compiled kernel runs without the GIL, but a signal handler runs only in the main
+    thread and only between bytecodes: had the main thread been evaluating, SIGTERM would
+    wait for the end of the evaluation, however long.
+    """
+
+    def __init__(self) -> None:
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._serve, name="evaluation", daemon=True)
+        self._thread.start()
+
+    def _serve(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            answer, box, done = job
+            try:
+                box.append(answer())
+            except Exception:  # handle_request does not raise; should it, the request goes unanswered
+                logger.exception("answering a request failed")
+            finally:
+                done.set()
+
+    def answer(self, answer: Callable[[], bytes], stop: threading.Event,
+               abandon: threading.Event) -> tuple[bool, bytes | None]:
+        """``(finished, reply)``: ``answer()`` run in the evaluation thread, awaited here.
+
+        Once ``stop`` is set the answer has :data:`STOP_GRACE` seconds left; once
+        ``abandon`` is set (or the grace is over) it is abandoned: ``(False, None)``.
+        """
+        box: list[bytes] = []
+        done = threading.Event()
+        self._jobs.put((answer, box, done))
+        deadline = None
+        while not done.wait(0.1):
+            if abandon.is_set():
+                return False, None
+            if stop.is_set():
+                if deadline is None:
+                    deadline = time.monotonic() + STOP_GRACE
+                    logger.info("finishing the request in hand (at most %.0f s more)", STOP_GRACE)
+                elif time.monotonic() >= deadline:
+                    return False, None
+        return True, box[0] if box else None
+
+    def close(self) -> None:
+        """End the thread after the job in hand (a daemon: an abandoned job does not keep the process)."""
+        self._jobs.put(None)
 
 
 _STOP = object()
@@ -179,7 +303,7 @@ _STOP = object()
 
 def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = None,
                evaluator: str = "fast", stop: threading.Event | None = None,
-               settings: BusSettings | None = None) -> None:
+               settings: BusSettings | None = None, limits: WorkerLimits = WorkerLimits()) -> None:
     """Serve evaluation requests on the bus at ``connect`` until ``stop`` is set (or SIGTERM/SIGINT).
 
     Parameters
@@ -194,13 +318,17 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
         ``"fast"`` (the compiled kernel) or ``"noop"`` (benchmarks of the bus alone).
     stop
         Set it to end the loop; signal handlers set it too when run in the main thread.
-        Set while the router is still awaited, the worker returns without serving.
+        Set while the router is still awaited, the worker returns without serving. The
+        request in hand then has :data:`STOP_GRACE` seconds left (none after a second signal).
     settings
         Bus authentication (:class:`~crystalbox.io.bus.BusSettings`); None reads ``$CRYSTALBOX_BUS_CONFIG``.
+    limits
+        What this worker accepts of a problem and a law (:class:`~crystalbox.io.limits.WorkerLimits`).
     """
     settings = bus_settings_from_env() if settings is None else settings
     worker = check_worker_id(worker_id or default_worker_id())
     stop = stop or threading.Event()
+    abandon = threading.Event()
     inbox: queue.Queue = queue.Queue()
     if evaluator == "fast":
         from .fast import warm_up
@@ -209,7 +337,11 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
     make_evaluator = EVALUATORS[evaluator]
 
     def on_signal(signum: int, _frame: object) -> None:
-        logger.info("worker %s: signal %d, stopping", worker, signum)
+        if stop.is_set():
+            logger.warning("worker %s: signal %d again, abandoning the request in hand", worker, signum)
+            abandon.set()
+        else:
+            logger.info("worker %s: signal %d, stopping", worker, signum)
         stop.set()
         inbox.put(_STOP)
 
@@ -223,8 +355,10 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
             raise
         logger.info("worker %s: stopped before its router at %s answered", worker, connect)
         return
+    evaluation = _EvaluationThread()
     with bus:
-        problems = ProblemCache(lambda h: bus.fetch(problem_key(h, namespace), timeout=FETCH_TIMEOUT), make_evaluator)
+        problems = ProblemCache(lambda h: bus.fetch(problem_key(h, namespace), timeout=FETCH_TIMEOUT), make_evaluator,
+                                limits)
         # The queryable first: a dispatcher that sees the token can send at once.
         queryable = bus.serve_inbox(eval_key(worker, namespace), inbox)
         token = bus.declare_token(worker_token_key(worker, namespace))
@@ -238,14 +372,26 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
                 if item is _STOP:
                     break
                 incoming: Incoming = item
+                finished, reply = evaluation.answer(
+                    lambda: handle_request(incoming.payload, worker=worker, problems=problems), stop, abandon)
+                if not finished:
+                    logger.warning("worker %s: abandoning the request in hand unanswered to stop "
+                                   "(its dispatcher sends it elsewhere)", worker)
+                    incoming.finish()
+                    break
                 try:
-                    incoming.reply(handle_request(incoming.payload, worker=worker, problems=problems))
+                    if reply is None:
+                        incoming.finish()
+                    else:
+                        incoming.reply(reply)
                 except Exception:  # a reply that cannot be sent must not end the worker
                     logger.exception("worker %s: replying failed", worker)
                     incoming.finish()
         finally:
+            # The token first: dispatchers stop sending before the queryable goes.
             token.close()
             queryable.close()
+            evaluation.close()
             while True:
                 try:
                     item = inbox.get_nowait()
@@ -257,13 +403,22 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
 
 
 def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator: str = "fast",
-                settings: BusSettings | None = None) -> int:
+                settings: BusSettings | None = None, limits: WorkerLimits = WorkerLimits(),
+                policy: RestartPolicy = RestartPolicy()) -> int:
     """Run ``procs`` worker processes (each its own session, token and queryable) until stopped.
 
-    ``procs == 1`` runs in this process. Otherwise children are started as ``crystalbox
-    worker --procs 1`` (:func:`~crystalbox.io.processes.start_crystalbox`), and SIGTERM/SIGINT is passed on to them; returns the worst exit code.
-    ``settings`` None reads ``$CRYSTALBOX_BUS_CONFIG``; children get the settings' file
-    through that variable.
+    ``procs == 1`` runs in this process. Otherwise a :class:`~crystalbox.io.processes.Supervisor`
+    keeps ``procs`` children of ``crystalbox worker --procs 1`` running (a child that dies
+    is restarted with a backoff; one that dies ``policy.max_crashes`` times in a row is
+    given up), until SIGTERM/SIGINT, which is passed on to them, or until every child was
+    given up. ``settings`` None reads ``$CRYSTALBOX_BUS_CONFIG``; children get the
+    settings' file through that variable, and ``limits`` as options.
+
+    Returns
+    -------
+    int
+        0 after a clean stop; otherwise the worst exit code of the children (1 if every
+        child was given up).
 
     Raises
     ------
@@ -274,30 +429,28 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
         raise ValueError(f"--procs must be >= 1, got {procs}")
     settings = bus_settings_from_env() if settings is None else settings
     if procs == 1:
-        run_worker(connect, namespace=namespace, evaluator=evaluator, settings=settings)
+        run_worker(connect, namespace=namespace, evaluator=evaluator, settings=settings, limits=limits)
         return 0
     if settings.source is None and settings != OPEN_BUS:
         raise ValueError("worker processes need bus settings read from a file (load_bus_settings)")
     # Each child is one `crystalbox worker --procs 1`, with the settings' file handed over by name.
-    arguments = ["worker", "--connect", connect, "--procs", "1", "--namespace", namespace, "--evaluator", evaluator]
-    children = []
-    try:
-        for _ in range(procs):
-            children.append(start_crystalbox(arguments, environment={BUS_CONFIG_ENV: settings.source or ""}))
-    except BaseException:
-        stop_processes(children, 10.0)
-        raise
+    arguments = ["worker", "--connect", connect, "--procs", "1", "--namespace", namespace, "--evaluator", evaluator,
+                 *limits.arguments()]
     stopping = threading.Event()
 
-    def on_signal(signum: int, _frame: object) -> None:
+    def on_signal(_signum: int, _frame: object) -> None:
         stopping.set()
-        for child in children:
-            if child.poll() is None:
-                child.send_signal(signal.SIGTERM)
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    try:
-        return max(abs(child.wait()) for child in children)
-    finally:
-        stop_processes(children, 10.0)
+    supervisor = Supervisor(arguments, procs, name="worker process", policy=policy,
+                            environment={BUS_CONFIG_ENV: settings.source or ""})
+    with supervisor:
+        while not stopping.wait(0.5):
+            if supervisor.exhausted:
+                logger.error("every worker process was given up: %s", "; ".join(supervisor.failures()))
+                break
+        codes = supervisor.stop(10.0)
+    if supervisor.exhausted:
+        return 1
+    return max(abs(code) for code in codes)

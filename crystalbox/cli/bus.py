@@ -6,7 +6,22 @@ import argparse
 import logging
 
 from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
+from ..io.limits import WorkerLimits, option_of
 from .common import add_namespace_argument
+
+# What each limit bounds, for --help (the defaults, and why, are WorkerLimits' docstring).
+_LIMIT_HELP = {
+    "max_oscillators": ("N", "oscillators of a problem"),
+    "max_samples": ("N", "simulation.n_samples"),
+    "max_window": ("T", "simulation.t_end - t_start, in the model's time unit"),
+    "max_steps": ("N", "simulation.max_steps, the integration steps of one simulation"),
+    "max_work": ("N", "max_steps × the vector field's terms (N + nonzero couplings + mean-field members): "
+                 "one simulation's arithmetic"),
+    "max_fit_budget": ("N", "constant_fit.budget, simulations per candidate"),
+    "max_memory_mb": ("MB", "MiB the arrays of one evaluation may take (estimated before they are allocated)"),
+    "max_nodes": ("N", "nodes of a law (the stricter of this and the problem's limit applies)"),
+    "max_height": ("N", "height of a law (the stricter of this and the problem's limit applies)"),
+}
 
 
 def add_commands(commands) -> None:
@@ -14,14 +29,24 @@ def add_commands(commands) -> None:
         "worker",
         help="serve evaluations to whichever coordinator asks",
         description="Start evaluation processes, each with its own Zenoh session, that connect to a router and "
-        "evaluate the candidates any coordinator sends them. SIGTERM or Ctrl-C ends them cleanly.",
+        "evaluate the candidates any coordinator sends them. A problem beyond this worker's limits (the --max-* "
+        "options) is refused with an error reply naming the field, its value and the limit. With --procs N a "
+        "supervisor restarts a process that dies (backoff 1, 2, 4 ... s; given up after 5 deaths in a row). "
+        "SIGTERM or Ctrl-C ends them cleanly: the request in hand gets 3 s more, a second signal abandons it.",
     )
     wo.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    wo.add_argument("--procs", type=int, default=1, help="number of single-threaded evaluation processes")
+    wo.add_argument("--procs", type=int, default=1,
+                    help="number of single-threaded evaluation processes, kept running by a supervisor")
     wo.add_argument("--worker-id", metavar="ID", help="the worker's id (with --procs 1; default <host>-<pid>-<random>)")
     wo.add_argument("--evaluator", choices=["fast", "noop", "sleep"], default="fast",
                     help="the compiled kernel, or a no-op / a 50 ms sleep for measuring the bus")
     add_namespace_argument(wo)
+    limits = wo.add_argument_group("limits", "what this worker accepts of a received problem")
+    defaults = WorkerLimits()
+    for field, (metavar, what) in _LIMIT_HELP.items():
+        default = getattr(defaults, field)
+        limits.add_argument(option_of(field), dest=field, type=float if field == "max_window" else int,
+                            default=default, metavar=metavar, help=f"most {what} (default {default:,})")
     wo.set_defaults(handler=worker_command)
 
     ro = commands.add_parser(
@@ -30,29 +55,42 @@ def add_commands(commands) -> None:
     )
     ro.add_argument("--listen", action="append", metavar="ENDPOINT",
                     help=f"endpoint to listen on; repeat for each interface (default {DEFAULT_ROUTER_ENDPOINT})")
+    ro.add_argument("--insecure", action="store_true",
+                    help="allow a non-loopback endpoint without TLS (anyone who reaches it can read the traffic)")
     ro.set_defaults(handler=router_command)
 
 
 def worker_command(args: argparse.Namespace) -> int:
+    from ..errors import ConfigError
+    from ..io.processes import exit_with_parent
+
+    # First: a worker started by a coordinator or a supervisor stops when that process dies,
+    # even while it compiles the kernel.
+    exit_with_parent()
     from workers.service import run_worker, run_workers
 
-    from ..errors import ConfigError
-
-    # Serving, fetching a problem, stopping: a worker's log (a file when the coordinator starts it) says so.
+    # Serving, fetching a problem, stopping, restarts: a worker's log (a file when the coordinator starts it) says so.
     logging.getLogger("workers").setLevel(logging.INFO)
+    logging.getLogger("crystalbox.io.processes").setLevel(logging.INFO)
+    try:
+        limits = WorkerLimits(**{field: getattr(args, field) for field in _LIMIT_HELP})
+    except ValueError as error:
+        raise ConfigError(f"{error} (crystalbox worker --max-*)") from None
     if args.worker_id is not None:
         if args.procs != 1:
             raise ConfigError("--worker-id names one process: it needs --procs 1")
-        run_worker(args.connect, namespace=args.namespace, worker_id=args.worker_id, evaluator=args.evaluator)
+        run_worker(args.connect, namespace=args.namespace, worker_id=args.worker_id, evaluator=args.evaluator,
+                   limits=limits)
         return 0
     if args.procs < 1:
         raise ConfigError(f"--procs must be >= 1, got {args.procs}")
-    return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator)
+    return run_workers(args.connect, procs=args.procs, namespace=args.namespace, evaluator=args.evaluator,
+                       limits=limits)
 
 
 def router_command(args: argparse.Namespace) -> int:
     from ..io.bus import run_router
 
     logging.getLogger("crystalbox.io.bus").setLevel(logging.INFO)  # where it listens, with what security
-    run_router(args.listen or [DEFAULT_ROUTER_ENDPOINT])
+    run_router(args.listen or [DEFAULT_ROUTER_ENDPOINT], insecure=args.insecure)
     return 0

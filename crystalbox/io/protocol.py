@@ -7,9 +7,14 @@ one msgpack map::
 
 Decoding enforces the payload size limit *before* unpacking, bounds msgpack's
 container sizes and nesting, never uses pickle or eval, validates every field's type
-and raises :class:`~crystalbox.errors.ProtocolError`. Laws travel in their wire form
+and raises :class:`~crystalbox.errors.ProtocolError`. A problem is rebuilt through its
+dataclasses, which check that its parts fit (lengths against N, sensors against the
+network, finite numbers), so a decoded problem never makes an array shorter than it
+says; how large a problem a receiver takes is the receiver's business
+(:class:`crystalbox.io.limits.WorkerLimits`). Laws travel in their wire form
 (:func:`~crystalbox.expression.law_to_wire`) and are validated against the problem's
-primitives and tree limits by :meth:`EvaluationRequest.laws` once the problem is known.
+primitives and the stricter of its tree limits and the receiver's by
+:meth:`EvaluationRequest.laws` once the problem is known.
 
 Problems are identified by :func:`problem_hash`, the sha256 of :func:`problem_to_wire`
 (a canonical msgpack encoding: dataclasses as maps with sorted field names, enums by
@@ -45,6 +50,7 @@ from ..expression import ControlLaw, TreeLimits, law_from_wire, law_to_wire
 from ..frequency import MeasureSettings
 from ..front import FrontMember
 from .keys import check_problem_hash, check_worker_id
+from .limits import MAX_CANDIDATES
 from ..model import OscillatorNetwork
 from ..primitives import Primitives
 from ..records import Form, Integer, RecordError, RecordLimits, codec
@@ -53,7 +59,6 @@ from ..simulation import KernelSettings, SimulationSettings
 
 PROTOCOL_VERSION = 1
 MAX_MESSAGE_BYTES = 4 * 1024 * 1024
-MAX_CANDIDATES = 4096
 MAX_TEXT = 4096
 MAX_NESTING = 16
 _SCHEMA_PREFIX = "crystalbox."
@@ -308,6 +313,15 @@ def _rebuild(obj: object, hint: object, path: str, depth: int) -> object:
 
 
 
+def stricter_limits(sender: TreeLimits, receiver: TreeLimits | None) -> TreeLimits:
+    """Each of the sender's tree limits capped by the receiver's (``receiver`` None: the sender's)."""
+    if receiver is None:
+        return sender
+    return TreeLimits(max_nodes=min(sender.max_nodes, receiver.max_nodes),
+                      max_height=min(sender.max_height, receiver.max_height),
+                      max_bytes=min(sender.max_bytes, receiver.max_bytes))
+
+
 def _laws_from_wire(builders: Sequence[tuple[str, Callable[[], ControlLaw]]]) -> list[ControlLaw]:
     """Laws a peer sent, each built (and so validated) by its ``(label, build)`` pair.
 
@@ -396,17 +410,26 @@ class EvaluationRequest(Message):
             candidates=tuple(candidates),
         )
 
-    def laws(self, problem: Problem) -> list[ControlLaw]:
+    def laws(self, problem: Problem, limits: TreeLimits | None = None) -> list[ControlLaw]:
         """The candidates' laws, validated against the problem's primitives and tree limits.
+
+        Parameters
+        ----------
+        problem
+            The problem the request names.
+        limits
+            The receiver's own tree limits: a law must then pass both these and the
+            problem's (the stricter of each), since the problem is the sender's word.
 
         Raises
         ------
         ProtocolError
             Naming the first invalid candidate.
         """
+        bounds = stricter_limits(problem.limits, limits)
         return _laws_from_wire([
             (f"candidate {i} (task {c.task_id})",
-             lambda c=c: law_from_wire(c.law, problem.primitives, problem.limits))
+             lambda c=c: law_from_wire(c.law, problem.primitives, bounds))
             for i, c in enumerate(self.candidates)])
 
 
@@ -502,8 +525,10 @@ class ErrorCode(enum.StrEnum):
     MALFORMED = "malformed"  # not a valid request message
     UNKNOWN_VERSION = "unknown_version"  # a request of a protocol version the worker does not speak
     UNKNOWN_PROBLEM = "unknown_problem"  # the problem could not be fetched by its hash
+    # the problem was fetched but is invalid, or beyond the worker's limits; the message names the field
+    PROBLEM_REJECTED = "problem_rejected"
     INVALID_LAW = "invalid_law"  # a candidate fails validation against the problem
-    INTERNAL = "internal"  # a bug in the worker; the message says more
+    INTERNAL = "internal"  # a bug in the worker, or memory exhausted while evaluating; the message says more
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -574,16 +599,20 @@ class FrontPublication(Message):
                    source=FrontSource(source), run_log=run_log,
                    laws=tuple(FrontMember.of(law, costs, flags) for law, costs, flags in laws))
 
-    def control_laws(self) -> list[ControlLaw]:
+    def control_laws(self, limits: TreeLimits | None = None) -> list[ControlLaw]:
         """The front's laws, validated against the problem's primitives and tree limits.
+
+        ``limits``: the receiver's own tree limits; a law must then pass the stricter of
+        these and the published problem's (as :meth:`EvaluationRequest.laws`).
 
         Raises
         ------
         ProtocolError
             Naming the first invalid law, or one whose length or constants disagree with its tree.
         """
+        bounds = stricter_limits(self.problem.limits, limits)
         return _laws_from_wire([
-            (f"front law {i}", lambda item=item: item.control_law(self.problem.primitives, self.problem.limits))
+            (f"front law {i}", lambda item=item: item.control_law(self.problem.primitives, bounds))
             for i, item in enumerate(self.laws)])
 
     def _body(self) -> dict:

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from crystalbox import ControlLaw, Evaluation, ProtocolError, parse_infix
+from crystalbox.expression import TreeLimits
 from crystalbox.io.keys import (
     check_namespace,
     eval_key,
@@ -63,6 +64,49 @@ def test_an_invalid_problem_is_a_protocol_error(short_problem):
     wire["f.primitives"]["f.functions"] = ["tan"]
     with pytest.raises(ProtocolError):
         problem_from_wire(wire)
+
+
+@pytest.mark.parametrize("path, value, message", [
+    ("network.alpha", [0.1], "OscillatorNetwork.alpha has 1 entries"),
+    ("network.x_initial", [], "OscillatorNetwork.x_initial has 0 entries"),
+    ("network.kappa", [[0.0]], "OscillatorNetwork.kappa must be N × N"),
+    ("primitives.sensors", ["xdot0", "xdot2"], r"primitives.sensors\[1\]: sensor 'xdot2' refers to oscillator 2"),
+    ("primitives.sensors", ["X_c0"], r"primitives.sensors\[0\]: sensor 'X_c0'"),
+    ("simulation.n_samples", 1, "SimulationSettings.n_samples must be >= 2"),
+    ("simulation.t_end", 0.0, "SimulationSettings.t_end must be > t_start"),
+    ("simulation.rtol", -1.0, "SimulationSettings.rtol must be > 0"),
+    ("simulation.max_steps", 0, "SimulationSettings.max_steps must be >= 1"),
+    ("kernel.atol", math.nan, "KernelSettings.atol must be finite"),
+    ("measure.transient_fraction", 1.0, r"measure.transient_fraction must be in \[0, 1\)"),
+    ("measure.amplitude_window_fraction", 0.0, r"measure.amplitude_window_fraction must be in \(0, 1\]"),
+    ("objectives.costs", [], "Objectives.costs must name at least one cost"),
+    ("objectives.penalty", math.inf, "Objectives.penalty must be finite"),
+    ("limits.max_nodes", 0, "limits.max_nodes must be >= 1"),
+])
+def test_a_problem_whose_parts_do_not_fit_is_a_protocol_error_naming_the_field(short_problem, path, value, message):
+    """What the kernel would index past (lengths, sensors, sample fractions) never leaves the decoder."""
+    wire = problem_to_wire(short_problem)
+    *parents, last = path.split(".")
+    node = wire
+    for part in parents:
+        node = node["f." + part]
+    node["f." + last] = value
+    with pytest.raises(ProtocolError, match=message):
+        problem_from_wire(wire)
+
+
+def test_the_receivers_tree_limits_bound_a_request_s_laws_with_the_problem_s(short_problem):
+    law = parse_infix("xdot0 + xdot1 + xdot0", short_problem.primitives)  # 5 nodes, height 2
+    request = EvaluationRequest(request_id=1, problem_hash=HASH, candidates=(Candidate.of(0, law),))
+    assert request.laws(short_problem, TreeLimits(max_nodes=5, max_height=2)) == [law]
+    with pytest.raises(ProtocolError, match="5 nodes, more than the limit of 4"):
+        request.laws(short_problem, TreeLimits(max_nodes=4))
+    generous = dataclasses.replace(short_problem, limits=TreeLimits(max_nodes=10**6))
+    with pytest.raises(ProtocolError, match="higher than the limit of 1"):
+        request.laws(generous, TreeLimits(max_height=1))
+    strict = dataclasses.replace(short_problem, limits=TreeLimits(max_nodes=3))
+    with pytest.raises(ProtocolError, match="more than the limit of 3"):
+        request.laws(strict, TreeLimits())
 
 
 def test_request_laws_are_validated_against_the_problem(short_problem):

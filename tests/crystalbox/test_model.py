@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -57,3 +59,33 @@ def test_sensor_names_map_to_state_components():
     for bad in ("xdot3", "y0", "x01", "xdot"):
         with pytest.raises(ValueError):
             sensor_index(bad, 3)
+
+
+def _pair(**changes):
+    fields = dict(omega=(1.0, 1.1), alpha=(0.1, 0.1), beta=(1.0, 1.0), c1=0.0, c2=0.02,
+                  kappa=((0.0, 0.0), (0.0, 0.0)), epsilon=((-1.0, 1.0), (1.0, -1.0)), actuator=(1.0, 1.0),
+                  x_initial=(1.0, 0.5), xdot_initial=(0.0, 0.0))
+    fields.update(changes)
+    return OscillatorNetwork(**fields)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"alpha": (0.1,)}, "OscillatorNetwork.alpha has 1 entries, but the network has N = 2"),
+    ({"beta": (1.0, 1.0, 1.0)}, "OscillatorNetwork.beta has 3 entries"),
+    ({"actuator": ()}, "OscillatorNetwork.actuator has 0 entries"),
+    ({"x_initial": ()}, "OscillatorNetwork.x_initial has 0 entries"),
+    ({"xdot_initial": (0.0,)}, "OscillatorNetwork.xdot_initial has 1 entries"),
+    ({"kappa": ((0.0,),)}, r"OscillatorNetwork.kappa must be N × N = 2 × 2, got 1 rows"),
+    ({"epsilon": ((0.0, 0.0), (0.0,))}, r"OscillatorNetwork.epsilon must be N × N = 2 × 2"),
+    ({"omega": (), "alpha": (), "beta": (), "kappa": (), "epsilon": (), "actuator": (), "x_initial": (),
+      "xdot_initial": ()}, "one entry per oscillator, got none"),
+    ({"omega": (math.nan, 1.0)}, "OscillatorNetwork.omega must be finite"),
+    ({"c2": math.inf}, "OscillatorNetwork.c2 must be finite"),
+    ({"kappa": ((0.0, math.inf), (0.0, 0.0))}, "OscillatorNetwork.kappa must be finite"),
+    ({"clusters": (1, 2)}, "clusters must be positive sizes summing to N = 2"),
+])
+def test_a_network_whose_lengths_or_numbers_are_wrong_is_refused_naming_the_field(changes, message):
+    """Every array built from a network (the vector field, the kernel's) relies on these lengths."""
+    _pair()
+    with pytest.raises(ValueError, match=message):
+        _pair(**changes)

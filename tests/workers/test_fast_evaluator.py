@@ -27,7 +27,7 @@ from crystalbox.evaluation import with_measure
 from crystalbox.expression import law_function
 from crystalbox.primitives import FUNCTIONS
 from workers import kernel
-from workers.fast import FastEvaluator, compile_program, warm_up
+from workers.fast import FastEvaluator, KernelInputError, Program, compile_program, warm_up
 
 EVERYTHING = Primitives(functions=tuple(FUNCTIONS), sensors=("x0", "x1", "xdot0", "xdot1"), constants=("k", "c"))
 POSITIONS = {"x0": 0, "x1": 1, "xdot0": 2, "xdot1": 3}
@@ -223,3 +223,53 @@ def test_seeded_random_tree_agrees_with_the_reference(half_window_fast, half_win
     robust_fast = FastEvaluator(robust, flag_quenching=False).evaluate(law)
     robust_reference = evaluate(robust, law, flag_quenching=False)
     assert robust_fast.costs[0] == pytest.approx(robust_reference.costs[0], abs=1e-3)
+
+
+def _unchecked(instance, **fields):
+    """A copy of a frozen dataclass with ``fields`` set past its validation, as code could build one."""
+    copy = replace(instance)
+    for name, value in fields.items():
+        object.__setattr__(copy, name, value)
+    return copy
+
+
+@pytest.mark.parametrize("field, value, argument", [
+    ("alpha", (0.1,), "alpha"),
+    ("actuator", (1.0, 1.0, 1.0), "actuator"),
+    ("x_initial", (), "y0"),
+    ("xdot_initial", (0.0, 0.0, 0.0, 0.0), "y0"),
+])
+def test_the_kernel_edge_refuses_a_network_that_skipped_validation(sync_config, field, value, argument):
+    """Memory safety does not rest on the model's validation alone: the kernel's edge checks every array."""
+    problem = replace(sync_config.problem, simulation=replace(sync_config.problem.simulation, t_end=10.0,
+                                                              n_samples=100))
+    broken = replace(problem, network=_unchecked(problem.network, **{field: value}))
+    with pytest.raises(KernelInputError, match=f"kernel argument {argument} must"):
+        FastEvaluator(broken)  # its first kernel call is the uncontrolled reference
+
+
+@pytest.mark.parametrize("ops, args, constants, message", [
+    ([kernel.OP_ADD], [0], [], "pops an empty stack"),
+    ([kernel.OP_SENSOR, kernel.OP_ADD], [0, 0], [], "pops an empty stack"),
+    ([kernel.OP_SENSOR, kernel.OP_SENSOR], [0, 1], [], "does not leave exactly one value"),
+    ([kernel.OP_SENSOR], [4], [], r"args \(sensor\) holds an index outside \[0, 4\)"),
+    ([kernel.OP_SENSOR], [-1], [], r"args \(sensor\)"),
+    ([kernel.OP_READING], [0], [], r"args \(reading\) holds an index outside \[0, 0\)"),
+    ([kernel.OP_CONST], [1], [2.0], "indexes past its program's constants"),
+    ([99], [0], [], "unknown opcode"),
+    ([], [], [], "empty program"),
+])
+def test_the_kernel_edge_refuses_a_program_that_would_leave_its_buffers(sync_config, ops, args, constants, message):
+    problem = replace(sync_config.problem, simulation=replace(sync_config.problem.simulation, t_end=10.0,
+                                                              n_samples=100))
+    evaluator = FastEvaluator(problem, flag_quenching=False)
+    program = Program(ops=np.array(ops, dtype=np.int64), args=np.array(args, dtype=np.int64),
+                      constants=np.array(constants, dtype=np.float64))
+    good = compile_program(parse_infix("-xdot0*k", problem.primitives).with_constants({"k": 1.0}),
+                           evaluator._positions, evaluator._state_size)
+    evaluator._run([good])  # the edge passes a real program
+    with pytest.raises(KernelInputError, match=message):
+        evaluator._run([good, program])
+    if ops:
+        with pytest.raises(KernelInputError, match=message):
+            evaluator._trajectory_of(program)
