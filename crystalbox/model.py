@@ -25,8 +25,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-_SENSOR_PATTERN = re.compile(r"^(x|xdot)(0|[1-9][0-9]*)$")
-_MEAN_FIELD_PATTERN = re.compile(r"^(X|Xdot)(?:_c(0|[1-9][0-9]*))?$")
+_SENSOR_PATTERN = re.compile(r"(x|xdot)(0|[1-9][0-9]*)")
+_MEAN_FIELD_PATTERN = re.compile(r"(X|Xdot)(?:_c(0|[1-9][0-9]*))?")
 
 # A field with this metadata is left out of the canonical wire form while it has its
 # default value, so adding it kept the problem hash of every existing problem unchanged.
@@ -190,7 +190,7 @@ def default_sensors(size: int) -> tuple[str, ...]:
 def is_sensor_name(name: str) -> bool:
     """Whether ``name`` has the form of a sensor: a state component (``x3``, ``xdot0``) or
     a mean field (``X``, ``Xdot``, ``X_c2``, ``Xdot_c0``)."""
-    return _SENSOR_PATTERN.match(name) is not None or _MEAN_FIELD_PATTERN.match(name) is not None
+    return _SENSOR_PATTERN.fullmatch(name) is not None or _MEAN_FIELD_PATTERN.fullmatch(name) is not None
 
 
 def sensor_index(name: str, size: int) -> int:
@@ -201,7 +201,7 @@ def sensor_index(name: str, size: int) -> int:
     ValueError
         If the name is not ``x<i>`` or ``xdot<i>`` with ``0 <= i < size``.
     """
-    match = _SENSOR_PATTERN.match(name)
+    match = _SENSOR_PATTERN.fullmatch(name)
     if match is None:
         raise ValueError(f"sensor {name!r} is not a state component (x<i> or xdot<i>)")
     kind, index = match.group(1), int(match.group(2))
@@ -219,9 +219,9 @@ def sensor_weights(name: str, network: OscillatorNetwork) -> tuple[tuple[int, fl
         If the name is no sensor of this network (an oscillator or cluster it lacks).
     """
     size = network.size
-    if _SENSOR_PATTERN.match(name):
+    if _SENSOR_PATTERN.fullmatch(name):
         return ((sensor_index(name, size), 1.0),)
-    match = _MEAN_FIELD_PATTERN.match(name)
+    match = _MEAN_FIELD_PATTERN.fullmatch(name)
     if match is None:
         raise ValueError(f"sensor {name!r} is not a state component (x<i>, xdot<i>) nor a mean field "
                          "(X, Xdot, X_c<k>, Xdot_c<k>)")
@@ -285,7 +285,7 @@ def sensor_readout(sensors: Sequence[str], network: OscillatorNetwork) -> Sensor
     weights: list[float] = []
     for name in sensors:
         pairs = sensor_weights(name, network)
-        if _SENSOR_PATTERN.match(name):
+        if _SENSOR_PATTERN.fullmatch(name):
             positions[name] = pairs[0][0]
             continue
         positions[name] = state_size + len(pointers) - 1

@@ -48,7 +48,7 @@ from crystalbox.io.bus import (
 from crystalbox.errors import CrystalboxError, ProtocolError
 from crystalbox.evaluation import costs_of
 from crystalbox.terminal import printable
-from crystalbox.io.keys import check_worker_id, eval_key, problem_key, worker_token_key
+from crystalbox.io.keys import check_worker_id, eval_key, is_owned_by, problem_key, worker_id_of, worker_token_key
 from crystalbox.io.limits import LimitExceeded, WorkerLimits
 from crystalbox.io.processes import RestartPolicy, Supervisor
 from crystalbox.io.protocol import (
@@ -78,6 +78,31 @@ def default_worker_id() -> str:
     """``<host>-<pid>-<random>``, restricted to key-safe characters."""
     host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40] or "host"
     return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
+
+
+def worker_id_for(settings: BusSettings, worker_id: str | None = None) -> str:
+    """The id this worker serves under: ``worker_id``, or one its identity owns.
+
+    Under a router's access control a worker identity (its user name) may serve only the
+    ids it owns (``<user>`` and ``<user>.<anything>``), so with credentials the default is
+    ``<user>.<host>-<pid>-<random>``; an explicit id the identity does not own is served
+    but warned about, since such a router drops its queryable and token.
+    """
+    identity = settings.worker_identity
+    if worker_id is not None:
+        worker = check_worker_id(worker_id)
+        if identity is not None and not is_owned_by(worker, identity):
+            logger.warning("worker id %s is not one that user %s owns (%s or %s.<anything>): a router with "
+                           "access control will not route requests to it", worker, identity, identity, identity)
+        return worker
+    local = default_worker_id()
+    if identity is None:
+        return local
+    try:
+        return worker_id_of(identity, local)
+    except ProtocolError as error:
+        logger.warning("user name %r cannot prefix a worker id (%s): serving as %s", identity, error, local)
+        return local
 
 
 def noop_evaluator(problem: Problem) -> Evaluator:
@@ -313,7 +338,8 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
     namespace
         Key prefix shared with the dispatchers this worker serves.
     worker_id
-        Key-safe id; default ``<host>-<pid>-<random>``.
+        Key-safe id; default ``<host>-<pid>-<random>``, prefixed ``<user>.`` with
+        credentials (:func:`worker_id_for`).
     evaluator
         ``"fast"`` (the compiled kernel) or ``"noop"`` (benchmarks of the bus alone).
     stop
@@ -326,7 +352,7 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
         What this worker accepts of a problem and a law (:class:`~crystalbox.io.limits.WorkerLimits`).
     """
     settings = bus_settings_from_env() if settings is None else settings
-    worker = check_worker_id(worker_id or default_worker_id())
+    worker = worker_id_for(settings, worker_id)
     stop = stop or threading.Event()
     abandon = threading.Event()
     inbox: queue.Queue = queue.Queue()

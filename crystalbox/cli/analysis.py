@@ -323,6 +323,9 @@ def _format_continuation(result) -> str:
 
 
 def analysis_service_command(args: argparse.Namespace) -> int:
+    from ..io.processes import exit_with_parent
+
+    exit_with_parent()  # the service of `crystalbox run --analyze` ends with its run, even a SIGKILLed one
     from analysis.isolation import Isolation, start_forkserver
     from analysis.service import REPORT_DIRECTORY, analyze_publication, front_directory
     from analysis.service import serve as serve_analysis

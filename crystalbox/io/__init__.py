@@ -5,6 +5,8 @@
 - :mod:`crystalbox.io.keys`: every key expression, built by functions.
 - :mod:`crystalbox.io.protocol`: the messages on the bus, typed frozen dataclasses with
   one msgpack codec, checked against the receiver's limits.
+- :mod:`crystalbox.io.limits`: what a receiver accepts of a problem and a law (its own
+  limits, never the sender's).
 - :mod:`crystalbox.io.dispatch`: farms evaluations out to workers and collects replies.
 - :mod:`crystalbox.io.runlog`: the MCAP run and analysis logs (writer, reader, schemas).
 - :mod:`crystalbox.io.processes`: starting, supervising and stopping child processes.

@@ -574,8 +574,9 @@ FRONT_LIMITS = RecordLimits(max_items=1024, max_text=MAX_TEXT, max_name=128)
 class FrontPublication(Message):
     """A run's final front, pushed to ``crystalbox/front`` when a run ends (or by a replay).
 
-    ``run_log`` is the path of the run's ``run.mcap`` on the publisher's host (or None),
-    so that a receiver on the same host can write ``analysis.mcap`` beside it.
+    ``run_log`` is the path of the run's ``run.mcap`` on the publisher's host (or None):
+    a label for reports, which a receiver never uses as a path (any publisher could name
+    any file).
     """
 
     SCHEMA: ClassVar[str] = _SCHEMA_PREFIX + "FrontPublication"

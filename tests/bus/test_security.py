@@ -378,3 +378,27 @@ def test_a_client_waits_for_a_late_router_and_says_so(monkeypatch, log_event) ->
             assert not thread.is_alive(), "the client did not connect once the router was up"
             opened["bus"].close()
     assert endpoint in waiting.messages[0] and "no TLS, no authentication" in waiting.messages[0]
+
+
+@pytest.mark.slow
+def test_workers_with_default_ids_join_a_router_with_access_control(certs: Path, tmp_path: Path, users_file: Path,
+                                                                    short_problem) -> None:
+    """``crystalbox worker --procs 2`` with credentials and no ``--worker-id`` (systemd, Slurm,
+    the README) takes ids its user owns, ``worker.<host>-<pid>-<random>``, and gets work."""
+    files = _acl_files("usrpwd", certs, tmp_path, users_file)
+    endpoint = free_tcp_endpoint()
+    settings = {role: load_bus_settings(path) for role, path in files.items()}
+    laws = random_laws(short_problem.primitives, 20, seed=10)
+    with Bus.router(endpoint, settings=settings["router"]), \
+            Bus.client(endpoint, settings=settings["coordinator"]) as coordinator, \
+            Dispatcher(coordinator, short_problem) as dispatcher:
+        host = start_crystalbox(["--bus-config", str(files["worker"]), "worker", "--connect", endpoint,
+                                 "--procs", "2", "--evaluator", "noop"], log=tmp_path / "host.log")
+        try:
+            assert dispatcher.wait_for(lambda live: len(live) >= 2, JOIN_TIMEOUT), \
+                f"default-id workers never joined: {(tmp_path / 'host.log').read_text(errors='replace')[-2000:]}"
+            assert all(worker.startswith("worker.") for worker in dispatcher.workers())
+            served = {o.worker for o in dispatcher.evaluate_outcomes(laws, timeout=BATCH_TIMEOUT)}
+            assert served <= dispatcher.workers() and served
+        finally:
+            stop_processes([host], 10.0)

@@ -89,3 +89,12 @@ def test_a_network_whose_lengths_or_numbers_are_wrong_is_refused_naming_the_fiel
     _pair()
     with pytest.raises(ValueError, match=message):
         _pair(**changes)
+
+
+def test_a_sensor_name_is_the_whole_text_not_a_prefix_of_it():
+    from crystalbox.model import is_sensor_name
+
+    assert is_sensor_name("xdot0") and is_sensor_name("x12") and is_sensor_name("X_c1") and is_sensor_name("Xdot")
+    # A trailing newline (what `$` lets through) or an escape would reach a terminal in the law's text.
+    for name in ("xdot0\n", "xdot0\x1b[2J", "xdot01", "Xdot_c1\n", " x0"):
+        assert not is_sensor_name(name), name

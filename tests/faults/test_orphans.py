@@ -1,6 +1,7 @@
 """No orphans: the children of a SIGKILLed ``crystalbox run`` exit within 5 s.
 
-A real ``crystalbox run`` process with two local workers is SIGKILLed once both serve.
+A real ``crystalbox run --analyze`` process with two local workers is SIGKILLed once both
+serve and its analysis service waits for fronts (the service's forkserver included).
 Its children are found through ``/proc`` by a marker in their environment (inherited from
 the run, so that the search finds this test's processes and nothing else, whoever their
 parent is after the kill); none may be left 5 s later.
@@ -43,22 +44,28 @@ def marked_processes(marker: str) -> list[int]:
 
 
 @pytest.mark.slow
-def test_the_workers_of_a_sigkilled_run_exit_within_5_s(tmp_path):
+def test_the_workers_and_analysis_service_of_a_sigkilled_run_exit_within_5_s(tmp_path):
     marker = uuid.uuid4().hex
     out = tmp_path / "run"
     coordinator = start_crystalbox(
         ["run", str(ROOT / "examples" / "sync.toml"), "--population", "8", "--generations", "200", "--workers", "2",
-         "--out", str(out), "--listen", free_tcp_endpoint()],
+         "--out", str(out), "--listen", free_tcp_endpoint(), "--analyze"],
         log=tmp_path / "run.log", environment={MARKER: marker})
     try:
         deadline = time.monotonic() + WORKER_START_TIMEOUT
         logs = [out / "logs" / f"worker-{i}.log" for i in range(2)]
-        while not all(log.is_file() and " serving " in log.read_text(errors="replace") for log in logs):
+        service_log = out / "logs" / "analysis-service.log"
+
+        def up() -> bool:
+            return (all(log.is_file() and " serving " in log.read_text(errors="replace") for log in logs)
+                    and service_log.is_file() and "waiting for fronts" in service_log.read_text(errors="replace"))
+
+        while not up():
             assert coordinator.poll() is None, (tmp_path / "run.log").read_text()
-            assert time.monotonic() < deadline, "the run's two workers did not come up"
+            assert time.monotonic() < deadline, "the run's two workers and its analysis service did not come up"
             time.sleep(0.1)
         children = [pid for pid in marked_processes(marker) if pid != coordinator.pid]
-        assert len(children) == 2, f"expected the two workers, found {children}"
+        assert len(children) >= 3, f"expected the two workers and the analysis service, found {children}"
 
         coordinator.send_signal(signal.SIGKILL)
         assert coordinator.wait(timeout=10.0) == -signal.SIGKILL
