@@ -10,9 +10,10 @@ and cuts the text to a bound.
 
 from __future__ import annotations
 
+import logging
 import unicodedata
 
-__all__ = ["printable"]
+__all__ = ["PrintableFormatter", "printable"]
 
 # Control characters (C0, DEL, C1), format characters (bidi overrides and isolates,
 # zero-width joiners), and line/paragraph separators and private-use and unassigned
@@ -62,3 +63,17 @@ def printable(text: object, *, max_chars: int = 1000, keep_newlines: bool = Fals
             break
         shown.append(piece)
     return "".join(shown)
+
+
+class PrintableFormatter(logging.Formatter):
+    """A log formatter whose output is :func:`printable` (newlines kept, for tracebacks).
+
+    The command line's second line of defence: a log record that quotes a peer's text
+    (a worker name, a refused law, an error message from a reply) cannot reach the
+    terminal as escape sequences even where the code that logged it forgot to filter.
+    """
+
+    MAX_CHARS = 20_000
+
+    def format(self, record: logging.LogRecord) -> str:
+        return printable(super().format(record), max_chars=self.MAX_CHARS, keep_newlines=True)

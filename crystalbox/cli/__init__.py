@@ -25,6 +25,7 @@ from pathlib import Path
 
 from ..errors import CrystalboxError
 from ..io.endpoints import BUS_CONFIG_ENV
+from ..terminal import PrintableFormatter, printable
 from . import analysis, bus, evaluate, search
 from .common import law_option_values
 
@@ -68,10 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(law_option_values(sys.argv[1:] if argv is None else list(argv)))
-    logging.basicConfig(
-        level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
-        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-    )
+    handler = logging.StreamHandler()
+    handler.setFormatter(PrintableFormatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)], handlers=[handler])
     if args.bus_config is not None:
         # Every session (router, coordinator, workers and their child processes) reads it from here.
         os.environ[BUS_CONFIG_ENV] = str(Path(args.bus_config).resolve()) if args.bus_config else ""
@@ -81,7 +81,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         _silence_stdout()
         return 0
     except (CrystalboxError, OSError) as error:
-        print(f"crystalbox: error: {error}", file=sys.stderr)
+        # An error may quote a peer's or a file's text (a refusal, a law): never escapes to the terminal.
+        print(f"crystalbox: error: {printable(error, max_chars=4000, keep_newlines=True)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("crystalbox: interrupted", file=sys.stderr)
