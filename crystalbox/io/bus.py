@@ -867,16 +867,23 @@ class Bus:
         The answer is the router's own record (its admin space, ``@/<router>/router/token/<key>``,
         read-only on every router :func:`router_config` makes): the Zenoh ids of the
         client and peer sessions that declared the token, as the router saw them
-        connect. Only replies from the router itself count (a session could serve that
-        key too). ``on_result(None)`` when no router says (no admin space, e.g. a zenohd
-        without it; access control forbidding this session to read it; a token behind
-        another router; the token already withdrawn).
+        connect, and the other routers it learnt the token from (sessions behind them,
+        which it does not name). Only replies from the routers asked count (a session
+        could serve that key too).
+
+        ``on_result`` gets the holders: the sessions named, and each other router the token
+        is also held behind (so that a session here and another behind a second router
+        are two holders, never one); a single id is always a session named by its router.
+        ``on_result(None)`` when no router can name a session: no admin space (e.g. a
+        zenohd without it), access control forbidding this session to read it, the token
+        held only behind one other router, or already withdrawn.
         """
         routers = [self.session_id] if self._is_router else [str(z) for z in self._session.info.routers_zid()]
         if not routers:
             on_result(None)
             return
-        holders: set[str] = set()
+        sessions: set[str] = set()
+        behind: set[str] = set()  # other routers the token is held behind
         answered: list[bool] = []
         remaining = [len(routers)]
         lock = threading.Lock()
@@ -887,21 +894,25 @@ class Bus:
                 return
             try:
                 listed = json.loads(sample.payload.to_bytes())
-                sessions = [str(z) for z in listed.get("clients", []) + listed.get("peers", [])]
+                named = [str(z) for z in listed.get("clients", []) + listed.get("peers", [])]
+                # A router lists itself among "routers" when a session of its own holds the token.
+                relays = [str(z) for z in listed.get("routers", []) if str(z) not in routers]
             except (ValueError, TypeError, AttributeError) as error:  # not the admin space we know
                 logger.debug("token holders of %s: unreadable answer %r: %s", key, sample.payload.to_bytes()[:200],
                              error)
                 return
             with lock:
                 answered.append(True)
-                holders.update(sessions)
+                sessions.update(named)
+                behind.update(relays)
 
         def on_done() -> None:
             with lock:
                 remaining[0] -= 1
                 if remaining[0]:
                     return
-                result = frozenset(holders) if answered and holders else None
+                holders = frozenset(sessions | behind)
+                result = holders if answered and (sessions or len(behind) > 1) else None
             on_result(result)
 
         for router in routers:

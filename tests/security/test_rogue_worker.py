@@ -7,15 +7,21 @@ worker's key and answers every request at once with perfect fake costs that clai
 from the honest worker. The dispatcher must return exactly what the honest worker computes
 (compared with :class:`workers.LocalEvaluator`, field by field) and count the rogue's
 replies as rejected; ``crystalbox evaluate --connect`` must print the honest numbers.
-With the deploy recipe's user/password access rules, an authenticated worker identity
-cannot even declare a queryable on the wildcards or on another identity's ids (its
-queryables never see such a request), while it can on its own (the positive control).
+Where no router names the honest worker's session, a rogue answering at once does not win
+when the honest answer comes after the request's timeout; a rogue on one router beside a
+worker behind another is a second holder of its token, never the one bound to it; a rogue
+with many sessions gets a bounded number of warnings. With the deploy recipe's
+user/password access rules, an authenticated worker identity cannot even declare a
+queryable on the wildcards or on another identity's ids (its queryables never see such a
+request), while it can on its own (the positive control).
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
+import logging
 import math
 import re
 import shutil
@@ -36,7 +42,8 @@ from crystalbox.corpus import random_laws
 from crystalbox.evaluation import Evaluation
 from crystalbox.io.bus import OPEN_BUS, Bus, BusSettings, client_config, free_tcp_endpoint, load_bus_settings, \
     router_config
-from crystalbox.io.dispatch import DispatchError, Dispatcher, DispatchSettings
+from crystalbox.io import dispatch
+from crystalbox.io.dispatch import DispatchError, Dispatcher, DispatchSettings, NoWorkers
 from crystalbox.io.keys import eval_key, worker_token_key
 from crystalbox.io.processes import crystalbox_command, start_crystalbox, stop_processes
 from crystalbox.io.protocol import (
@@ -48,6 +55,7 @@ from crystalbox.io.protocol import (
     problem_hash,
 )
 from workers import LocalEvaluator
+from workers.service import noop_evaluator, run_worker
 
 ROOT = Path(__file__).resolve().parents[2]
 HONEST = "honest"
@@ -132,6 +140,14 @@ def wait_until_routed(asker: Bus, key: str, rogue: Rogue, declared: str) -> None
     while rogue.seen[declared] == 0:
         assert time.monotonic() < deadline, f"the rogue's {declared} queryable never got a query"
         asker.fetch(key, payload=b"routing probe", timeout=2)
+
+
+def _admin_record(session: zenoh.Session, router_zid: str, key: str) -> dict:
+    """The router's admin-space record of token ``key`` ({} while it has none), read directly (not via Bus)."""
+    for reply in session.get(f"@/{router_zid}/router/token/{key}", timeout=3):
+        if reply.ok is not None:
+            return json.loads(reply.ok.payload.to_bytes())
+    return {}
 
 
 # ------------------------------------------------------------------------------ fixtures
@@ -225,13 +241,21 @@ def test_a_rogue_claiming_the_honest_workers_token_leaves_it_idle_not_trusted(op
                                                                                reference, same, rogue_factory,
                                                                                log_event) -> None:
     rogue = rogue_factory(open_bus.endpoint, short_problem)
+    # The honest worker up first (alone, its token would be the rogue's: that is being a worker).
+    deadline = time.monotonic() + JOIN_TIMEOUT
+    while not _admin_record(rogue.session, open_bus.router.session_id, worker_token_key(HONEST)).get("clients"):
+        assert time.monotonic() < deadline, "the honest worker never declared its token"
+        time.sleep(0.1)
     rogue.token(worker_token_key(HONEST))  # first: once the queryable after it is routed, so is the token
     rogue.answer_on("crystalbox/eval/*")
     wait_until_routed(open_bus.router, eval_key(HONEST), rogue, "crystalbox/eval/*")
     settings = DispatchSettings(batch_size=3, idle_warning=0.5)
     with log_event("crystalbox.io.dispatch", "sessions hold its liveliness token") as contested, \
             Dispatcher(open_bus.router, short_problem, settings=settings) as dispatcher:
-        assert dispatcher.wait_for(lambda live: HONEST in live, JOIN_TIMEOUT), "the honest worker never joined"
+        # Contested: not a usable worker (it gets no work, and waits for workers do not count it).
+        assert dispatcher.wait_for(lambda _usable: HONEST in dispatcher.contested_workers(), JOIN_TIMEOUT), \
+            "the honest worker's token was never seen contested"
+        assert HONEST not in dispatcher.workers()
         with pytest.raises(DispatchError, match="24 of 24 evaluations still missing"):
             dispatcher.evaluate_outcomes(laws, timeout=2.0)
         assert contested.messages and rogue.session_id in contested.messages[0]
@@ -300,6 +324,161 @@ def test_without_a_router_that_names_the_session_two_answers_resolve_nothing(sho
     finally:
         stop_processes([worker], 10.0)
         router.close()
+
+
+@contextlib.contextmanager
+def worker_thread(endpoint: str, worker_id: str, evaluator: str = "noop") -> Iterator[None]:
+    """The real worker loop (:func:`run_worker`) on a thread of this process: fast where no kernel is needed."""
+    stop = threading.Event()
+    thread = threading.Thread(target=run_worker, args=(endpoint,), daemon=True, name=f"worker {worker_id}",
+                              kwargs={"worker_id": worker_id, "evaluator": evaluator, "stop": stop,
+                                      "settings": OPEN_BUS})
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+
+
+def test_without_a_router_that_names_the_session_a_rogue_does_not_win_when_the_honest_reply_is_late(
+        short_problem, laws, same, rogue_factory) -> None:
+    # The review of item 8: with no session named, a result counted when one session alone had
+    # answered by the request's end, so a rogue answering at once won whenever the honest
+    # worker took longer than the request timeout. Only a request that completed (every
+    # session it reached finished) can show that one session alone answered.
+    endpoint = free_tcp_endpoint()
+    config = router_config(endpoint, settings=OPEN_BUS)
+    config.insert_json5("adminspace/enabled", "false")
+    router = Bus(zenoh.open(config), is_router=True)
+    batch = laws[:4]
+    try:
+        with worker_thread(endpoint, HONEST, evaluator="sleep"):  # 50 ms a law: 0.2 s a request of 4
+            # Positive control: the honest worker alone, no session named, in time: exact results.
+            with Dispatcher(router, short_problem, settings=DispatchSettings(batch_size=4)) as dispatcher:
+                assert dispatcher.wait_for(lambda usable: HONEST in usable, JOIN_TIMEOUT)
+                alone = dispatcher.evaluate_outcomes(batch, timeout=BATCH_TIMEOUT)
+                assert dispatcher.worker_session(HONEST) is None and dispatcher.rejected_replies == 0
+            assert all(same(o.evaluation, r) for o, r in zip(alone, noop_evaluator(short_problem)(batch), strict=True))
+            rogue = rogue_factory(endpoint, short_problem)
+            rogue.answer_on("crystalbox/eval/*")
+            wait_until_routed(router, eval_key(HONEST), rogue, "crystalbox/eval/*")
+            settings = DispatchSettings(batch_size=4, credits=1, request_timeout=0.12, max_attempts=2)
+            with Dispatcher(router, short_problem, settings=settings) as dispatcher:
+                assert dispatcher.wait_for(lambda usable: HONEST in usable, JOIN_TIMEOUT)
+                with pytest.raises(DispatchError, match="failed on 2 attempts"):
+                    dispatcher.evaluate_outcomes(batch, timeout=BATCH_TIMEOUT)
+                assert rogue.replies >= 2 and dispatcher.rejected_replies >= 2
+    finally:
+        router.close()
+
+
+@contextlib.contextmanager
+def two_routers() -> Iterator[tuple[str, Bus, str, Bus]]:
+    """Router A (the dispatcher's) and router B connected to it: ``(a_endpoint, a, b_endpoint, b)``."""
+    a_endpoint, b_endpoint = free_tcp_endpoint(), free_tcp_endpoint()
+    config_b = router_config(b_endpoint, settings=OPEN_BUS)
+    config_b.insert_json5("connect/endpoints", json.dumps([a_endpoint]))
+    with Bus.router(a_endpoint, settings=OPEN_BUS) as router_a, Bus(zenoh.open(config_b), is_router=True) as router_b:
+        yield a_endpoint, router_a, b_endpoint, router_b
+
+
+def claim_beside(rogue: Rogue, router_a: Bus, router_b: Bus) -> None:
+    """The rogue declares the honest worker's token and queryable on A; wait until A lists both holders."""
+    rogue.token(worker_token_key(HONEST))
+    rogue.answer_on(eval_key(HONEST))  # a whole worker on A: its token and its queryable
+    deadline = time.monotonic() + ROUTED_TIMEOUT
+    while not ((record := _admin_record(rogue.session, router_a.session_id, worker_token_key(HONEST)))
+               .get("clients") == [rogue.session_id] and router_b.session_id in record.get("routers", [])):
+        assert time.monotonic() < deadline, f"router A never listed both holders: {record}"
+        time.sleep(0.05)
+    wait_until_routed(router_a, eval_key(HONEST), rogue, eval_key(HONEST))
+
+
+def test_a_rogue_on_one_router_beside_a_worker_behind_another_is_a_second_holder(short_problem, laws, same,
+                                                                                 rogue_factory) -> None:
+    # The review of item 8: the router's record lists sessions behind other routers under
+    # "routers", which was not read; a rogue on router A holding the token of a worker behind
+    # router B was the only holder named, and the dispatcher bound the worker to the rogue.
+    batch = laws[:6]
+    with two_routers() as (a_endpoint, router_a, b_endpoint, router_b), worker_thread(b_endpoint, HONEST):
+        rogue = rogue_factory(a_endpoint, short_problem)
+        claim_beside(rogue, router_a, router_b)
+        settings = DispatchSettings(batch_size=3, idle_warning=0.3, worker_wait=1.5)
+        with Dispatcher(router_a, short_problem, settings=settings) as dispatcher:
+            with pytest.raises(NoWorkers, match=rf"{HONEST} \(contested: 2 sessions hold its token"):
+                dispatcher.evaluate_outcomes(batch, timeout=BATCH_TIMEOUT)
+            assert rogue.replies == 0
+            # The rogue gone, the worker behind B is asked about again: held behind one router,
+            # its session unnamed, it serves under the one-session-alone rule.
+            rogue.close()
+            assert dispatcher.wait_for(lambda usable: HONEST in usable, JOIN_TIMEOUT)
+            outcomes = dispatcher.evaluate_outcomes(batch, timeout=BATCH_TIMEOUT)
+            assert dispatcher.worker_session(HONEST) is None
+            # Positive control: a worker of router A itself is bound to its session (a router
+            # lists itself among "routers" for its own sessions: not a second holder).
+            with worker_thread(a_endpoint, "near"):
+                assert dispatcher.wait_for(lambda usable: "near" in usable, JOIN_TIMEOUT)
+                assert dispatcher.worker_session("near") is not None
+                assert dispatcher.contested_workers() == frozenset()
+    assert {o.worker for o in outcomes} == {HONEST}
+    assert all(same(o.evaluation, r) for o, r in zip(outcomes, noop_evaluator(short_problem)(batch), strict=True))
+
+
+def test_a_worker_whose_session_no_router_named_is_asked_about_again(short_problem, laws, same,
+                                                                     rogue_factory) -> None:
+    # The review of item 8: a worker the router did not name (one admin-space timeout, or
+    # behind another router) stayed unnamed for ever, so a rogue that claimed its token later
+    # was never seen as a second holder.
+    batch = laws[:6]
+    with two_routers() as (a_endpoint, router_a, b_endpoint, router_b), worker_thread(b_endpoint, HONEST):
+        settings = DispatchSettings(batch_size=3, idle_warning=0.3, worker_wait=1.5)
+        with Dispatcher(router_a, short_problem, settings=settings) as dispatcher:
+            assert dispatcher.wait_for(lambda usable: HONEST in usable, JOIN_TIMEOUT)
+            outcomes = dispatcher.evaluate_outcomes(batch, timeout=BATCH_TIMEOUT)  # unnamed, and serving
+            assert dispatcher.worker_session(HONEST) is None
+            rogue = rogue_factory(a_endpoint, short_problem)
+            claim_beside(rogue, router_a, router_b)
+            assert dispatcher.wait_for(lambda _usable: HONEST in dispatcher.contested_workers(), JOIN_TIMEOUT), \
+                "the unnamed worker was never asked about again"
+            replies = rogue.replies
+            with pytest.raises(NoWorkers, match=rf"{HONEST} \(contested: 2 sessions hold its token"):
+                dispatcher.evaluate_outcomes(batch, timeout=BATCH_TIMEOUT)
+            assert rogue.replies == replies  # nothing more was sent to the contested worker
+    assert all(same(o.evaluation, r) for o, r in zip(outcomes, noop_evaluator(short_problem)(batch), strict=True))
+
+
+def test_a_rogue_with_many_sessions_gets_a_bounded_number_of_warnings(short_problem, laws, rogue_factory, caplog,
+                                                                      monkeypatch) -> None:
+    # The review of item 8: every new replier session got a WARNING and was remembered for
+    # ever; a peer rotating sessions filled the log and the dispatcher's memory.
+    monkeypatch.setattr(dispatch, "WARNED_SESSIONS", 3)
+    endpoint = free_tcp_endpoint()
+    sessions = dispatch.REJECTION_WARNINGS + 3
+    with Bus.router(endpoint, settings=OPEN_BUS) as router, worker_thread(endpoint, HONEST):
+        rogues = [rogue_factory(endpoint, short_problem) for _ in range(sessions)]
+        for rogue in rogues:
+            rogue.answer_on("crystalbox/eval/*")
+        for rogue in rogues:
+            wait_until_routed(router, eval_key(HONEST), rogue, "crystalbox/eval/*")
+        with caplog.at_level(logging.INFO, logger="crystalbox.io.dispatch"):
+            settings = DispatchSettings(batch_size=3, credits=1)
+            with Dispatcher(router, short_problem, settings=settings) as dispatcher:
+                assert dispatcher.wait_for(lambda usable: HONEST in usable, JOIN_TIMEOUT)
+                dispatcher.evaluate_outcomes(laws[:3], timeout=BATCH_TIMEOUT)  # one request
+                deadline = time.monotonic() + ROUTED_TIMEOUT
+                while dispatcher.rejected_replies < sessions:  # the rest handled between batches
+                    assert time.monotonic() < deadline, f"{dispatcher.rejected_replies} of {sessions} rejected"
+                    dispatcher.workers()
+                    time.sleep(0.05)
+                remembered = len(dispatcher._warned_repliers)
+    warned = [r for r in caplog.records if r.levelno == logging.WARNING and "rejected a reply" in r.getMessage()]
+    summaries = [r.getMessage() for r in caplog.records if "session(s) not named above" in r.getMessage()]
+    assert sum(rogue.replies for rogue in rogues) == sessions
+    assert len(warned) == dispatch.REJECTION_WARNINGS
+    assert len(summaries) == 1 and summaries[0].startswith("3 more replies rejected") and "from 3 session(s)" in \
+        summaries[0]
+    assert remembered <= 3
 
 
 # ------------------------------------------------------------------------------ access control
