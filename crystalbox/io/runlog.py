@@ -169,7 +169,7 @@ _SCHEMAS: dict[str, dict] = {
             "time": {"type": "integer", "description": "ns since the epoch, when the dispatcher learnt of it"},
             "task_ids": {"type": "array", "items": {"type": "integer"}, "description": "tasks handed back"},
             "request_ids": {"type": "array", "items": {"type": "integer"}},
-            "live": {"type": "integer", "description": "workers the dispatcher holds after the event"},
+            "live": {"type": "integer", "description": "usable workers the dispatcher holds after the event"},
             "reason": {"type": ["string", "null"]},
         },
     },
