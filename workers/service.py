@@ -1,17 +1,23 @@
 """The worker process: serve evaluation requests from the bus until told to stop.
 
 One worker process evaluates one request at a time. Zenoh's callback only queues each
-query; the main thread takes them in turn and hands each to the evaluation thread,
-which decodes it, fetches the problem (once per hash, from whoever dispatches it, then
-cached), evaluates and answers, while the main thread stays free for signals. A
-malformed request, one of an unknown protocol version, an unknown problem, a problem
-that is invalid or beyond the worker's limits (:class:`~crystalbox.io.limits.WorkerLimits`)
-or an invalid law gets an :class:`ErrorReply` and a log line, and the worker keeps serving.
+query, in an inbox of :data:`INBOX_SIZE` (a query that finds it full is answered at once
+with a ``BUSY`` :class:`ErrorReply`); the main thread takes them in turn and hands each
+to the evaluation thread, which decodes it, fetches the problem (once per hash, from
+whoever dispatches it, then cached), checks the request's whole work against the
+worker's ``max_request_work``, evaluates and answers, while the main thread stays free
+for signals. A malformed request, one of an unknown protocol version, an unknown
+problem, a problem that is invalid or beyond the worker's limits
+(:class:`~crystalbox.io.limits.WorkerLimits`) or whose set-up fails, a request whose
+work is beyond them, or an invalid law gets an :class:`ErrorReply` and a log line, and
+the worker keeps serving.
 
-SIGTERM or Ctrl-C withdraws the liveliness token first, gives the request in hand
+SIGTERM or Ctrl-C withdraws the liveliness token at once, gives the request in hand
 :data:`STOP_GRACE` seconds to finish (a second signal cuts that short), then abandons it
 unanswered (the dispatcher sends it elsewhere), drops the queued ones and closes the
-session: a worker stops within seconds even in the middle of a long evaluation.
+session: a worker stops within seconds even in the middle of a long evaluation. The
+signal handler only sets events (the main loop polls them), so that it never waits for
+a lock the interrupted main thread holds.
 
 Started as ``crystalbox worker --connect tcp/127.0.0.1:7447 [--procs N] [--namespace NS]``
 (``crystalbox --bus-config FILE worker ...`` for TLS or user/password; the default is the
@@ -70,6 +76,7 @@ UNKNOWN_PROBLEM_RETRY = 2.0  # seconds before a hash that could not be fetched i
 CACHED_PROBLEMS = 8
 REJECTED_PROBLEMS = 64  # refusals remembered by hash: a problem is its content, so a refusal stands
 STOP_GRACE = 3.0  # seconds the request in hand may still take after SIGTERM
+STOP_POLL = 0.2  # seconds between the main loop's looks at ``stop`` while the inbox is empty
 
 Evaluator = Callable[[Sequence], list[Evaluation]]
 
@@ -147,7 +154,16 @@ class ProblemUnavailable(CrystalboxError):
 
 
 class ProblemCache:
-    """Problems (and their evaluators) by hash, fetched on first use, checked against the worker's limits; LRU.
+    """Problems by hash, fetched on first use and checked against the worker's limits; their evaluators, built
+    when first needed; LRU.
+
+    A problem is *admitted* (:meth:`problem`: fetched, valid, within
+    :meth:`WorkerLimits.check <crystalbox.io.limits.WorkerLimits.check>`) before its
+    evaluator is *built* (:meth:`evaluator`, which for the compiled kernel integrates the
+    uncontrolled system once), so that a request's whole work, set-up included, is
+    checked before anything is simulated. Whatever refuses a problem, a limit or any
+    error of the check or of building its evaluator, is remembered by hash (a problem is
+    its content, so a refusal stands) and answered as ``PROBLEM_REJECTED``.
 
     Parameters
     ----------
@@ -164,12 +180,27 @@ class ProblemCache:
         self._fetch = fetch
         self._make = make_evaluator
         self.limits = limits
-        self._entries: collections.OrderedDict[str, tuple[Problem, Evaluator]] = collections.OrderedDict()
+        self._admitted: collections.OrderedDict[str, Problem] = collections.OrderedDict()
+        self._entries: collections.OrderedDict[str, Evaluator] = collections.OrderedDict()
         self._rejected: collections.OrderedDict[str, str] = collections.OrderedDict()
         self._failed: dict[str, tuple[float, ErrorCode, str]] = {}
 
     def get(self, problem_hash: str) -> tuple[Problem, Evaluator]:
-        """The problem and its evaluator.
+        """The problem and its evaluator (:meth:`problem`, then :meth:`evaluator`).
+
+        Raises
+        ------
+        ProblemUnavailable
+            As :meth:`problem` and :meth:`evaluator`.
+        """
+        return self.problem(problem_hash), self.evaluator(problem_hash)
+
+    def is_built(self, problem_hash: str) -> bool:
+        """Whether the evaluator of this (admitted) problem is built: no set-up left to pay for."""
+        return problem_hash in self._entries
+
+    def problem(self, problem_hash: str) -> Problem:
+        """The problem, fetched and admitted (its evaluator is not built here).
 
         Raises
         ------
@@ -178,9 +209,9 @@ class ProblemCache:
             :data:`UNKNOWN_PROBLEM_RETRY` s), ``PROBLEM_REJECTED`` if what is served is
             invalid or beyond the limits (the message names the field, its value and the limit).
         """
-        if problem_hash in self._entries:
-            self._entries.move_to_end(problem_hash)
-            return self._entries[problem_hash]
+        if problem_hash in self._admitted:
+            self._admitted.move_to_end(problem_hash)
+            return self._admitted[problem_hash]
         if problem_hash in self._rejected:
             raise ProblemUnavailable(ErrorCode.PROBLEM_REJECTED, self._rejected[problem_hash])
         until, code, message = self._failed.get(problem_hash, (0.0, ErrorCode.UNKNOWN_PROBLEM, ""))
@@ -207,24 +238,57 @@ class ProblemCache:
         self._failed[problem_hash] = (time.monotonic() + UNKNOWN_PROBLEM_RETRY, code, message)
         raise ProblemUnavailable(code, message)
 
-    def _admit(self, problem_hash: str, problem: Problem) -> tuple[Problem, Evaluator]:
-        named = f"problem {problem_hash[:12]} ({printable(problem.name, max_chars=60)})"
+    def evaluator(self, problem_hash: str) -> Evaluator:
+        """The evaluator of a problem :meth:`problem` admitted, built on first use.
+
+        Raises
+        ------
+        ProblemUnavailable
+            ``PROBLEM_REJECTED`` if building it failed (then and for ever after), naming the error.
+        """
+        if problem_hash in self._entries:
+            self._entries.move_to_end(problem_hash)
+            return self._entries[problem_hash]
+        problem = self.problem(problem_hash)
         try:
-            self.limits.check(problem)  # before anything of the problem's size is allocated
-            entry = (problem, self._make(problem))
-        except LimitExceeded as error:
-            self._reject(problem_hash, f"{named}: {error}")
+            evaluate = self._make(problem)
         except MemoryError:
-            self._reject(problem_hash, f"{named} needs more memory than this host can allocate; lower its limits "
-                         "(crystalbox worker --max-memory)")
-        self._entries[problem_hash] = entry
+            self._reject(problem_hash, f"{self._named(problem_hash, problem)} needs more memory than this host can "
+                         "allocate; lower its limits (crystalbox worker --max-memory)")
+        except Exception as error:  # whatever the sender made of it, it costs a refusal, not the worker
+            logger.debug("setting up problem %s failed", problem_hash[:12], exc_info=True)
+            self._reject(problem_hash, f"{self._named(problem_hash, problem)} could not be set up: "
+                         f"{type(error).__name__}: {printable(str(error), max_chars=300)}")
+        self._entries[problem_hash] = evaluate
         while len(self._entries) > CACHED_PROBLEMS:
             self._entries.popitem(last=False)
+        return evaluate
+
+    @staticmethod
+    def _named(problem_hash: str, problem: Problem) -> str:
+        return f"problem {problem_hash[:12]} ({printable(problem.name, max_chars=60)})"
+
+    def _admit(self, problem_hash: str, problem: Problem) -> Problem:
+        named = self._named(problem_hash, problem)
+        try:
+            self.limits.check(problem)  # before anything of the problem's size is allocated
+        except LimitExceeded as error:
+            self._reject(problem_hash, f"{named}: {error}")
+        except Exception as error:  # a check that fails on a value nobody foresaw refuses the problem too
+            logger.debug("checking problem %s failed", problem_hash[:12], exc_info=True)
+            self._reject(problem_hash, f"{named} could not be checked against this worker's limits: "
+                         f"{type(error).__name__}: {printable(str(error), max_chars=300)}")
+        self._admitted[problem_hash] = problem
+        while len(self._admitted) > CACHED_PROBLEMS:
+            evicted, _ = self._admitted.popitem(last=False)
+            self._entries.pop(evicted, None)
         logger.info("fetched %s", named)
-        return entry
+        return problem
 
     def _reject(self, problem_hash: str, message: str) -> typing.NoReturn:
         logger.warning("rejecting %s", message)
+        self._admitted.pop(problem_hash, None)
+        self._entries.pop(problem_hash, None)
         self._rejected[problem_hash] = message
         while len(self._rejected) > REJECTED_PROBLEMS:
             self._rejected.popitem(last=False)
@@ -234,6 +298,9 @@ class ProblemCache:
 def handle_request(payload: bytes | None, *, worker: str, problems: ProblemCache) -> bytes:
     """Answer one request payload: an :class:`EvaluationResult` or an :class:`ErrorReply` (bytes).
 
+    The request's whole work (its candidates' simulations, and the problem's set-up if
+    its evaluator is not built yet) is checked against ``max_request_work`` before
+    anything is simulated: beyond it, a ``REQUEST_TOO_LARGE`` reply names the numbers.
     Never raises for anything in the payload or the problem it names: a bug or exhausted
     memory while evaluating is an ``INTERNAL`` error reply (and a trace in the log).
     """
@@ -251,13 +318,23 @@ def handle_request(payload: bytes | None, *, worker: str, problems: ProblemCache
         return refuse(-1, ErrorCode.MALFORMED, str(error))
     try:
         try:
-            problem, evaluate = problems.get(request.problem_hash)
+            problem = problems.problem(request.problem_hash)
         except ProblemUnavailable as error:
             return refuse(request.request_id, error.code, error.message)
         try:
             laws = request.laws(problem, problems.limits.tree_limits(problem.limits))
         except ProtocolError as error:
             return refuse(request.request_id, ErrorCode.INVALID_LAW, str(error))
+        fitted = sum(1 for law in laws if law.constants)
+        try:
+            problems.limits.check_request(problem, fitted=fitted, plain=len(laws) - fitted,
+                                          set_up=not problems.is_built(request.problem_hash))
+        except LimitExceeded as error:
+            return refuse(request.request_id, ErrorCode.REQUEST_TOO_LARGE, str(error))
+        try:
+            evaluate = problems.evaluator(request.problem_hash)
+        except ProblemUnavailable as error:
+            return refuse(request.request_id, error.code, error.message)
         evaluations = evaluate(laws)
         results = tuple(CandidateResult.of(c.task_id, e)
                         for c, e in zip(request.candidates, evaluations, strict=True))
@@ -296,12 +373,15 @@ class _EvaluationThread:
             finally:
                 done.set()
 
-    def answer(self, answer: Callable[[], bytes], stop: threading.Event,
-               abandon: threading.Event) -> tuple[bool, bytes | None]:
+    def answer(self, answer: Callable[[], bytes], stop: threading.Event, abandon: threading.Event,
+               on_stop: Callable[[], None] = lambda: None) -> tuple[bool, bytes | None]:
         """``(finished, reply)``: ``answer()`` run in the evaluation thread, awaited here.
 
-        Once ``stop`` is set the answer has :data:`STOP_GRACE` seconds left; once
-        ``abandon`` is set (or the grace is over) it is abandoned: ``(False, None)``.
+        Once ``stop`` is set, ``on_stop()`` is called at once (the worker withdraws its
+        token) and the answer has :data:`STOP_GRACE` seconds left; once ``abandon`` is set
+        (or the grace is over) it is abandoned: ``(False, None)``. An abandoned answer
+        goes on computing in the evaluation thread (a compiled kernel call cannot be
+        interrupted) until it ends or the process exits; its result is dropped.
         """
         box: list[bytes] = []
         done = threading.Event()
@@ -312,6 +392,7 @@ class _EvaluationThread:
                 return False, None
             if stop.is_set():
                 if deadline is None:
+                    on_stop()
                     deadline = time.monotonic() + STOP_GRACE
                     logger.info("finishing the request in hand (at most %.0f s more)", STOP_GRACE)
                 elif time.monotonic() >= deadline:
@@ -323,13 +404,54 @@ class _EvaluationThread:
         self._jobs.put(None)
 
 
-_STOP = object()
+class _Inbox(queue.Queue):
+    """The queries waiting for the evaluation thread: at most ``maxsize``; beyond that each is refused as busy.
+
+    Filled by Zenoh's callback thread alone (through :meth:`put`, which never blocks it),
+    emptied by the worker's main loop. A query that finds the inbox full is answered at
+    once with a ``BUSY`` :class:`ErrorReply` (request id -1: it was not read), so that a
+    flood of 4 MiB requests costs at most ``maxsize`` payloads of memory, and the
+    dispatcher sends the request again, elsewhere or after a pause.
+    """
+
+    def __init__(self, maxsize: int, worker: str) -> None:
+        if maxsize < 1:
+            raise ValueError(f"the inbox must hold at least one request, got {maxsize}")
+        super().__init__(maxsize)
+        self._busy = ErrorReply(request_id=-1, worker=worker, code=ErrorCode.BUSY,
+                                message=f"worker {worker} has {maxsize} request(s) waiting: try again later "
+                                "or elsewhere").to_bytes()
+        self.refused = 0
+
+    def put(self, item: Incoming, block: bool = True, timeout: float | None = None) -> None:
+        try:
+            super().put(item, block=False)
+        except queue.Full:
+            self.refused += 1
+            if self.refused == 1 or self.refused % 100 == 0:
+                logger.warning("inbox full (%d waiting): %d request(s) refused as busy so far", self.maxsize,
+                               self.refused)
+            try:
+                item.reply(self._busy)
+            except Exception:  # the asker is gone: nothing to answer
+                logger.debug("answering a request as busy failed", exc_info=True)
+                item.finish()
+
+
+#: Requests a worker holds waiting beside the one in hand: a dispatcher keeps
+#: ``DispatchSettings.credits`` (2) in flight per worker, so four dispatchers fit.
+INBOX_SIZE = 8
 
 
 def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = None,
                evaluator: str = "fast", stop: threading.Event | None = None,
-               settings: BusSettings | None = None, limits: WorkerLimits = WorkerLimits()) -> None:
+               settings: BusSettings | None = None, limits: WorkerLimits = WorkerLimits(),
+               inbox_size: int = INBOX_SIZE) -> None:
     """Serve evaluation requests on the bus at ``connect`` until ``stop`` is set (or SIGTERM/SIGINT).
+
+    Run in a thread, it may return while an abandoned request (see ``stop``) is still
+    being computed by its evaluation thread (a daemon; the result is dropped): a compiled
+    kernel call cannot be interrupted, and the process's exit ends it.
 
     Parameters
     ----------
@@ -350,12 +472,14 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
         Bus authentication (:class:`~crystalbox.io.bus.BusSettings`); None reads ``$CRYSTALBOX_BUS_CONFIG``.
     limits
         What this worker accepts of a problem and a law (:class:`~crystalbox.io.limits.WorkerLimits`).
+    inbox_size
+        Requests held waiting beside the one in hand; more are answered ``BUSY`` (:class:`_Inbox`).
     """
     settings = bus_settings_from_env() if settings is None else settings
     worker = worker_id_for(settings, worker_id)
     stop = stop or threading.Event()
     abandon = threading.Event()
-    inbox: queue.Queue = queue.Queue()
+    inbox = _Inbox(inbox_size, worker)
     if evaluator == "fast":
         from .fast import warm_up
 
@@ -363,13 +487,14 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
     make_evaluator = EVALUATORS[evaluator]
 
     def on_signal(signum: int, _frame: object) -> None:
+        # Events only: the handler runs between two bytecodes of the main thread, which may be
+        # holding the inbox's (non-reentrant) lock in inbox.get; the main loop polls ``stop``.
         if stop.is_set():
             logger.warning("worker %s: signal %d again, abandoning the request in hand", worker, signum)
             abandon.set()
         else:
             logger.info("worker %s: signal %d, stopping", worker, signum)
         stop.set()
-        inbox.put(_STOP)
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, on_signal)
@@ -389,17 +514,20 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
         queryable = bus.serve_inbox(eval_key(worker, namespace), inbox)
         token = bus.declare_token(worker_token_key(worker, namespace))
         logger.info("worker %s serving %s", worker, eval_key(worker, namespace))
+
+        def withdraw() -> None:
+            """The token first, as soon as a stop is seen: dispatchers stop sending (idempotent)."""
+            token.close()
+
         try:
             while not stop.is_set():
                 try:
-                    item = inbox.get(timeout=0.5)  # wakes to re-check ``stop`` if set from another thread
+                    incoming: Incoming = inbox.get(timeout=STOP_POLL)  # wakes to re-check ``stop``
                 except queue.Empty:
                     continue
-                if item is _STOP:
-                    break
-                incoming: Incoming = item
                 finished, reply = evaluation.answer(
-                    lambda: handle_request(incoming.payload, worker=worker, problems=problems), stop, abandon)
+                    lambda: handle_request(incoming.payload, worker=worker, problems=problems), stop, abandon,
+                    on_stop=withdraw)
                 if not finished:
                     logger.warning("worker %s: abandoning the request in hand unanswered to stop "
                                    "(its dispatcher sends it elsewhere)", worker)
@@ -414,17 +542,15 @@ def run_worker(connect: str, *, namespace: str = "", worker_id: str | None = Non
                     logger.exception("worker %s: replying failed", worker)
                     incoming.finish()
         finally:
-            # The token first: dispatchers stop sending before the queryable goes.
-            token.close()
+            # The token first (if not yet withdrawn): dispatchers stop sending before the queryable goes.
+            withdraw()
             queryable.close()
             evaluation.close()
             while True:
                 try:
-                    item = inbox.get_nowait()
+                    inbox.get_nowait().finish()
                 except queue.Empty:
                     break
-                if item is not _STOP:
-                    item.finish()
             logger.info("worker %s stopped", worker)
 
 
@@ -443,8 +569,8 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
     Returns
     -------
     int
-        0 after a clean stop; otherwise the worst exit code of the children (1 if every
-        child was given up).
+        0 after a clean stop (a slot waiting out its backoff at the time does not count);
+        otherwise the worst exit code of the children stopped (1 if every child was given up).
 
     Raises
     ------
@@ -463,14 +589,17 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
     arguments = ["worker", "--connect", connect, "--procs", "1", "--namespace", namespace, "--evaluator", evaluator,
                  *limits.arguments()]
     stopping = threading.Event()
+    supervisor = Supervisor(arguments, procs, name="worker process", policy=policy,
+                            environment={BUS_CONFIG_ENV: settings.source or ""})
 
     def on_signal(_signum: int, _frame: object) -> None:
+        # Events only. The children may have had the signal too (Ctrl-C, a systemd stop):
+        # their deaths from now on are the stop's, not crashes to restart.
+        supervisor.stop_restarting()
         stopping.set()
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    supervisor = Supervisor(arguments, procs, name="worker process", policy=policy,
-                            environment={BUS_CONFIG_ENV: settings.source or ""})
     with supervisor:
         while not stopping.wait(0.5):
             if supervisor.exhausted:
@@ -479,4 +608,5 @@ def run_workers(connect: str, *, procs: int = 1, namespace: str = "", evaluator:
         codes = supervisor.stop(10.0)
     if supervisor.exhausted:
         return 1
-    return max(abs(code) for code in codes)
+    # The children stopped here (a slot in backoff had none running; its death was logged when it came).
+    return max((abs(code) for code in codes), default=0)

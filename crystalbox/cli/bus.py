@@ -11,17 +11,30 @@ from .common import add_namespace_argument
 
 # What each limit bounds, for --help (the defaults, and why, are WorkerLimits' docstring).
 _LIMIT_HELP = {
-    "max_oscillators": ("N", "oscillators of a problem"),
-    "max_samples": ("N", "simulation.n_samples"),
-    "max_window": ("T", "simulation.t_end - t_start, in the model's time unit"),
-    "max_steps": ("N", "simulation.max_steps, the integration steps of one simulation"),
-    "max_work": ("N", "max_steps × the vector field's terms (N + nonzero couplings + mean-field members): "
-                 "one simulation's arithmetic"),
-    "max_fit_budget": ("N", "constant_fit.budget, simulations per candidate"),
-    "max_memory_mb": ("MB", "MiB the arrays of one evaluation may take (estimated before they are allocated)"),
-    "max_nodes": ("N", "nodes of a law (the stricter of this and the problem's limit applies)"),
-    "max_height": ("N", "height of a law (the stricter of this and the problem's limit applies)"),
+    "max_oscillators": ("N", "the most oscillators of a problem"),
+    "max_samples": ("N", "the most samples of a simulation, simulation.n_samples"),
+    "max_window": ("T", "the longest integration window, simulation.t_end - t_start, in the model's time unit"),
+    "max_steps": ("N", "the most integration steps of one simulation, simulation.max_steps"),
+    "max_work": ("N", "the most arithmetic of one simulation: max_steps × the vector field's terms, "
+                 "N + nonzero couplings + mean-field members"),
+    "max_fit_budget": ("N", "the most simulations of one candidate's constant fit, constant_fit.budget"),
+    "max_request_work": ("N", "the most arithmetic of one request: its simulations × max_steps × the terms, "
+                         "counting one simulation per candidate, the fit budget per fitted one and one to set "
+                         "a new problem up"),
+    "max_memory_mb": ("MIB", "the most memory one evaluation's arrays may take, in MiB, estimated before "
+                      "they are allocated"),
+    "max_magnitude": ("X", "the largest |value| of a network's parameters and initial state, and of "
+                      "simulation.t_start"),
+    "max_nodes": ("N", "the most nodes of a law; the stricter of this and the problem's limit applies"),
+    "max_height": ("N", "the greatest height of a law; the stricter of this and the problem's limit applies"),
 }
+
+
+def _shown(default: float) -> str:
+    """A default as --help shows it: 1,024 and 100,000 (not 100,000.0)."""
+    if isinstance(default, float) and default.is_integer():
+        return f"{default:,.0f}"
+    return f"{default:,}"
 
 
 def add_commands(commands) -> None:
@@ -35,7 +48,7 @@ def add_commands(commands) -> None:
         "SIGTERM or Ctrl-C ends them cleanly: the request in hand gets 3 s more, a second signal abandons it.",
     )
     wo.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
-    wo.add_argument("--procs", type=int, default=1,
+    wo.add_argument("--procs", type=int, default=1, metavar="N",
                     help="number of single-threaded evaluation processes, kept running by a supervisor")
     wo.add_argument("--worker-id", metavar="ID", help="the worker's id (with --procs 1; default <host>-<pid>-<random>)")
     wo.add_argument("--evaluator", choices=["fast", "noop", "sleep"], default="fast",
@@ -45,8 +58,8 @@ def add_commands(commands) -> None:
     defaults = WorkerLimits()
     for field, (metavar, what) in _LIMIT_HELP.items():
         default = getattr(defaults, field)
-        limits.add_argument(option_of(field), dest=field, type=float if field == "max_window" else int,
-                            default=default, metavar=metavar, help=f"most {what} (default {default:,})")
+        limits.add_argument(option_of(field), dest=field, type=float if isinstance(default, float) else int,
+                            default=default, metavar=metavar, help=f"{what} (default {_shown(default)})")
     wo.set_defaults(handler=worker_command)
 
     ro = commands.add_parser(

@@ -39,7 +39,9 @@ How it works (one thread sends; Zenoh callbacks only record into a queue):
   reply, invalid reply, or a reply Zenoh dropped for exceeding ``max_message_size``) is
   re-dispatched too, and that worker backs off briefly. Results are accepted once per
   task id; late and duplicate replies are ignored. A task that failed ``max_attempts``
-  times raises :class:`DispatchError`.
+  times raises :class:`DispatchError`, naming the last refusal (a problem or a request
+  beyond the workers' limits). A ``BUSY`` refusal (the worker's inbox was full) costs no
+  attempt: the worker backs off and the tasks go out again.
 - *No worker*: while evaluations wait and no usable worker is connected, a warning is
   logged every ``idle_warning`` seconds instead of a silent hang, naming the router
   endpoint when the dispatcher was told it, the workers present but not usable, and
@@ -78,6 +80,7 @@ from .keys import eval_key, problem_key, worker_from_token_key, worker_token_key
 from ..problem import Problem
 from .protocol import (
     Candidate,
+    ErrorCode,
     ErrorReply,
     EvaluationRequest,
     EvaluationResult,
@@ -233,6 +236,7 @@ class _Task:
     attempts: int = 0
     holders: int = 0  # requests in flight that contain it
     queued: bool = True
+    refusal: str | None = None  # the last worker refusal of a request that held it ("worker w: code: message")
 
 
 class Dispatcher:
@@ -692,8 +696,9 @@ class Dispatcher:
             if task_id in self._outcomes or task.holders > 0 or task.queued:
                 continue
             if task.attempts >= self.settings.max_attempts:
+                refused = f"; last refusal: {task.refusal}" if task.refusal else ""
                 raise DispatchError(f"candidate {task.index} failed on {task.attempts} attempts; last on "
-                                    f"worker {request.worker}")
+                                    f"worker {request.worker}{refused}")
             task.queued = True
             self._pending.appendleft(task_id)
             requeued.append(task_id)
@@ -754,8 +759,7 @@ class Dispatcher:
             message = decode_message(payload, max_bytes=self.settings.max_reply_bytes,
                                      expect=(EvaluationResult, ErrorReply))
             if isinstance(message, ErrorReply):
-                logger.warning("worker %s refused request %d: %s: %s", request.worker, request_id,
-                               message.code.value, message.message)
+                self._refused(request_id, request, message)
                 return
             self._check_result(request_id, request, message)
         except ProtocolError as error:
@@ -766,6 +770,30 @@ class Dispatcher:
             self._accept(request, message)
         elif request.held is None:
             request.held = message  # judged when the request completes: who else answered?
+
+    def _refused(self, request_id: int, request: _Request, reply: ErrorReply) -> None:
+        """A worker's refusal: the request ends without a result and its tasks are re-dispatched (:meth:`_on_done`).
+
+        ``BUSY`` (its inbox was full: the request was not even read) costs the tasks no
+        attempt, only the worker a pause (its back-off); any other refusal counts as an
+        attempt, and is named by the :class:`DispatchError` of a task that runs out of
+        ``max_attempts`` (a problem or a request beyond every worker's limits so ends
+        the batch with the workers' reason, after ``max_attempts`` requests).
+        """
+        if reply.code is ErrorCode.BUSY:
+            logger.info("worker %s is busy (request %d not read): sending its task(s) again", request.worker,
+                        request_id)
+            for task_id in request.task_ids:
+                task = self._tasks.get(task_id)
+                if task is not None and task.attempts > 0:
+                    task.attempts -= 1
+            return
+        logger.warning("worker %s refused request %d: %s: %s", request.worker, request_id, reply.code.value,
+                       reply.message)
+        for task_id in request.task_ids:
+            task = self._tasks.get(task_id)
+            if task is not None:
+                task.refusal = f"worker {request.worker}: {reply.code.value}: {reply.message}"[:1000]
 
     def _check_result(self, request_id: int, request: _Request, result: EvaluationResult) -> None:
         if result.request_id != request_id or result.problem_hash != self.problem_hash:

@@ -307,13 +307,31 @@ class Supervisor:
             self._thread = threading.Thread(target=self._watch, name="supervisor", daemon=True)
             self._thread.start()
 
+    def stop_restarting(self) -> None:
+        """Restart no child from now on: the deaths that follow are the stop's (a signal to the
+        whole process group), expected, and neither restarted nor warned about.
+
+        Only sets an event: safe to call from a signal handler.
+        """
+        self._stopping.set()
+
     def stop(self, timeout: float = 10.0) -> list[int]:
-        """Stop watching, then stop every child (:func:`stop_processes`); their exit codes."""
+        """Stop watching, then stop every child (:func:`stop_processes`).
+
+        Returns
+        -------
+        list[int]
+            The exit codes of the children that were stopped here: a slot given up, or
+            waiting out its backoff, had no child running, and its last death (already
+            logged) is not the stop's.
+        """
         self._stopping.set()
         if self._thread is not None:
             self._thread.join()
         with self._lock:
-            return stop_processes([slot.process for slot in self._slots], timeout)
+            running = [slot for slot in self._slots if not slot.given_up and slot.restart_at is None]
+            stop_processes([slot.process for slot in self._slots], timeout)
+            return [slot.process.returncode for slot in running]
 
     @property
     def processes(self) -> list[subprocess.Popen]:

@@ -528,6 +528,11 @@ class ErrorCode(enum.StrEnum):
     # the problem was fetched but is invalid, or beyond the worker's limits; the message names the field
     PROBLEM_REJECTED = "problem_rejected"
     INVALID_LAW = "invalid_law"  # a candidate fails validation against the problem
+    # the request's simulations × max_steps × step terms exceed the worker's --max-request-work; the message
+    # names the numbers
+    REQUEST_TOO_LARGE = "request_too_large"
+    # the worker's inbox is full: the request was not read (request_id -1) and may be sent again, elsewhere or later
+    BUSY = "busy"
     INTERNAL = "internal"  # a bug in the worker, or memory exhausted while evaluating; the message says more
 
 

@@ -158,3 +158,22 @@ def test_a_sigkilled_local_worker_of_a_run_is_restarted_and_the_front_is_unchang
     assert len(set(joins)) == 3 and killed["pid"] in {_pid_of(w) for w in joins}
     assert sorted(p.name for p in logs.iterdir()) == ["worker-0.log", "worker-1.log"]
     assert json.loads(expected)
+
+
+def test_a_stop_reports_only_the_children_it_stopped_and_a_stop_s_deaths_are_not_restarted(log_event):
+    # One slot always crashes (argparse's exit 2) and waits out a long backoff when the stop
+    # comes: its death is not the stop's, and the stop's exit codes leave it out.
+    policy = RestartPolicy(first_delay=30.0, max_delay=30.0, max_crashes=5)
+    with Supervisor(["--no-such-option"], 1, name="child", policy=policy, poll=0.02) as supervisor:
+        _wait(lambda: supervisor.processes[0].poll() is not None, 30.0, "the child to crash")
+        time.sleep(0.2)  # the supervisor sees the death and schedules the restart
+        assert supervisor.stop() == []
+    # Deaths after stop_restarting (a signal to the whole group) are neither restarted nor warned about.
+    with log_event("crystalbox.io.processes", "died after") as died, \
+            Supervisor(["--no-such-option"], 2, name="child", poll=0.02) as supervisor:
+        supervisor.stop_restarting()
+        _wait(lambda: all(p.poll() is not None for p in supervisor.processes), 30.0, "the children to exit")
+        time.sleep(0.2)
+        assert supervisor.restarts == 0
+        assert supervisor.stop() == [2, 2]
+    assert died.messages == []
