@@ -26,8 +26,10 @@ from .observers import (
 )
 from .publication import publish_front
 from .replay import (
+    CorruptLogError,
     RunLog,
     RunLogError,
+    check_resumable,
     format_replay,
     front_publication,
     publish_replay,
@@ -41,11 +43,12 @@ from .search import SearchOutcome, search
 from .settings import GPSettings, RunSettings, SearchConfig, gp_settings, load_search_config, search_config
 
 __all__ = [
-    "Broadcast", "CacheStats", "EvaluationCache", "EvaluationsDone", "Evolution", "EvolutionSnapshot",
-    "GPSettings", "GenerationAsked", "GenerationRecord", "GenerationSummary", "GenerationTold",
+    "Broadcast", "CacheStats", "CorruptLogError", "EvaluationCache", "EvaluationsDone", "Evolution",
+    "EvolutionSnapshot", "FrontFilesObserver", "GPSettings", "GenerationAsked", "GenerationRecord", "GenerationSummary", "GenerationTold",
     "LogPromotionObserver", "Progress",
     "ProgressObserver", "RunError", "RunLog", "RunLogError", "RunLogObserver", "RunLogWriter", "RunResult",
-    "RunSettings", "Scored", "SearchConfig", "SearchObserver", "SearchOutcome", "evolve", "format_replay",
+    "RunSettings", "Scored", "SearchConfig", "SearchObserver", "SearchOutcome", "check_resumable", "evolve",
+    "format_replay",
     "front_json", "front_publication", "front_records", "front_table", "gp_settings", "load_search_config",
     "logged_search_config",
     "publish_front", "publish_replay", "read_run_log", "replay_json", "run", "search", "search_config",

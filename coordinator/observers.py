@@ -246,13 +246,18 @@ class RunLogObserver(SearchObserver):
         or None to log no trajectory.
     points, preview_points
         Samples kept per trajectory in ``/trajectory`` and ``/trajectory/preview``.
+    directory
+        The held run directory whose log ``writer`` writes (``run.mcap.partial``, renamed
+        onto ``run.mcap`` by :class:`LogPromotionObserver`): a failed write names the log
+        where it is then, ``run.mcap`` once promoted. None: the writer's path.
     """
 
     def __init__(self, writer: RunLogWriter, *, run_id: str,
                  trajectories: concurrent.futures.Future | None = None,
-                 points: int, preview_points: int) -> None:
+                 points: int, preview_points: int, directory: RunDirectory | None = None) -> None:
         self.writer = writer
         self.run_id = run_id
+        self._directory = directory
         self._trajectories = trajectories
         self._points = points
         self._preview_points = preview_points
@@ -265,7 +270,10 @@ class RunLogObserver(SearchObserver):
             with self.writer.timed():
                 yield
         except OSError as error:
-            raise OutputWriteError(self.writer.path, error) from error
+            # The writer still has the name it opened (the partial one): after the rename the
+            # file the user has, and the one the resume command names, is run.mcap.
+            path = self.writer.path if self._directory is None else self._directory.current_log
+            raise OutputWriteError(path, error) from error
 
     def resumed(self, state: ResumeState) -> None:
         # The old log's history goes in unchanged, so that the new log is complete and resumable in turn.

@@ -40,6 +40,7 @@ from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, 
 from crystalbox.io.runlog import (CorruptLogError, Damage, LoggedMessage, LogKind, RunLogError, analysis_log_path,
                                   read_log)
 from crystalbox.records import number_from_json
+from crystalbox.terminal import printable
 
 from .evolution import EvolutionSnapshot, check_random_state, check_same_as, distinct_slots
 from .publication import publish_front
@@ -256,26 +257,41 @@ def _critical(record: Mapping[str, Any], version: int | None) -> str:
                                        legacy_null=version == 1))
     except ValueError:
         value = "?"
-    return f"{record.get('parameter', record.get('kind', '?'))} = {value}: {record.get('meaning', '')}"
+    parameter = printable(record.get("parameter", record.get("kind", "?")))
+    return f"{parameter} = {value}: {printable(record.get('meaning', ''))}"
+
+
+#: A law's text is shown whole up to this many characters (the codec's byte limit is 64 KiB).
+_LAW_CHARS = 100_000
+
+
+def _law(value: object) -> str:
+    """A law's text read from the file, safe to print."""
+    return printable(value, max_chars=_LAW_CHARS)
 
 
 def format_replay(log: RunLog, generation: int | None = None) -> str:
     """A plain-text summary: one row per generation and the final front, or one generation's front.
+
+    A log file is untrusted input, like a peer's message: every text read from it (the run
+    id, the problem's name, laws, paths, the analysis records) goes through
+    :func:`crystalbox.terminal.printable`, so no escape sequence or line break from the
+    file reaches the terminal.
 
     Raises
     ------
     ValueError
         If ``generation`` is not in the log.
     """
-    header = (f"run {log.run_id}: {log.run['problem_name']}, seed {log.seed}, "
+    header = (f"run {printable(log.run_id)}: {printable(log.run['problem_name'])}, seed {log.seed}, "
               f"{len(log.generations)} complete generation(s)"
               + (", cut short" if log.truncated else "") + (", corrupt" if log.damage else "")
               + ("" if log.front is not None else ", not finished" if not _front_lost(log) else ", final front lost"))
     for damage in log.damage:
-        header += f"\ndamaged: {_damage_line(log, damage)}"
+        header += f"\ndamaged: {printable(_damage_line(log, damage))}"
     if log.run.get("resumed_from"):
-        header += f"\nresumed from {log.run['resumed_from']['path']} after generation " \
-                  f"{log.run['resumed_from']['generation']}"
+        header += f"\nresumed from {printable(log.run['resumed_from']['path'])} after generation " \
+                  f"{printable(log.run['resumed_from']['generation'])}"
     if generation is not None:
         rows = [row for row in log.generations if row.generation == generation]
         if not rows:
@@ -285,7 +301,7 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
         lines = [header, f"generation {row.generation}: {row.asked} asked, {row.evaluated} evaluated, "
                          f"{row.cache_hits} cache hits, best costs {', '.join(map(_cost, row.best_costs))}, "
                          f"front {row.front_size}", "costs  law"]
-        lines += [f"{', '.join(map(_cost, costs))}  {infix}" for infix, costs in row.front]
+        lines += [f"{', '.join(map(_cost, costs))}  {_law(infix)}" for infix, costs in row.front]
         return "\n".join(lines) + "\n"
     table = [("generation", "evaluations", "evaluated", "cache hits", "best Γ1", "front", "workers", "seconds")]
     table += [(str(r.generation), str(r.evaluations), str(r.evaluated), str(r.cache_hits), _cost(r.best_first_cost),
@@ -296,18 +312,19 @@ def format_replay(log: RunLog, generation: int | None = None) -> str:
     lines = [header] + ["  ".join(c.rjust(w) for c, w in zip(row, widths)) for row in table]
     if log.front is not None:
         lines.append("final front:")
-        lines += [f"  {', '.join(map(_cost, m.costs))}  {m.infix}" for m in log.front]
+        lines += [f"  {', '.join(map(_cost, m.costs))}  {_law(m.infix)}" for m in log.front]
     if log.trajectories:
-        lines.append(f"trajectories of {len(log.trajectories)} front law(s), {log.trajectories[0]['points']} of "
-                     f"{log.trajectories[0]['samples']} samples each (/trajectory)")
+        first = log.trajectories[0]
+        lines.append(f"trajectories of {len(log.trajectories)} front law(s), {printable(first['points'])} of "
+                     f"{printable(first['samples'])} samples each (/trajectory)")
     if log.analysis_path is not None:
-        lines.append(f"analysis ({log.analysis_path}): {len(log.analysis)} law(s)")
+        lines.append(f"analysis ({printable(log.analysis_path)}): {len(log.analysis)} law(s)")
         for record in log.analysis:
             simplified = (record.get("simplified") or {}).get("infix")
             critical = "; ".join(_critical(c, log.analysis_version) for c in record.get("critical_values") or ())
-            lines.append(f"  [{record['status']}] {record['law']['infix']}"
-                         + (f" = {simplified}" if simplified else "") + (f"; {critical}" if critical else "")
-                         + (f"; report {record['report']}" if record.get("report") else ""))
+            lines.append(f"  [{printable(record['status'])}] {_law(record['law']['infix'])}"
+                         + (f" = {_law(simplified)}" if simplified else "") + (f"; {critical}" if critical else "")
+                         + (f"; report {printable(record['report'])}" if record.get("report") else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -424,14 +441,7 @@ def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> Resu
         If the log has no complete generation, was written for another problem, or holds invalid data.
     """
     check_resumable(log)
-    if log.run["problem_hash"] != problem_hash(problem):
-        raise RunLogError(f"{log.path} was written for problem {log.run['problem_hash'][:12]}, "
-                          f"not this one ({problem_hash(problem)[:12]}): resume with the same configuration")
-    logged_gp, gp = log.settings.get("gp"), plain(gp_settings)
-    if logged_gp != gp:
-        changed = sorted(k for k in gp if not isinstance(logged_gp, dict) or logged_gp.get(k) != gp[k])
-        raise RunLogError(f"{log.path} was written with other [gp] settings ({', '.join(changed)}): "
-                          f"resume with the same configuration and overrides")
+    check_same_run(log, problem, gp_settings)
     generations = [m for m in log.messages if m.topic == "/generation"]
     if not generations:
         raise RunLogError(f"{log.path} holds no complete generation: start the run afresh")
@@ -462,6 +472,28 @@ def resume_state(log: RunLog, problem: Problem, gp_settings: GPSettings) -> Resu
     history = tuple(m for m in log.messages if m.topic in RESUME_TOPICS - {"/run"})
     return ResumeState(run_id=log.run_id, generation=int(last["generation"]), snapshot=snapshot,
                        evaluations=tuple(evaluations), history=history)
+
+
+def check_same_run(log: RunLog, problem: Problem, gp_settings: GPSettings) -> None:
+    """Refuse to continue ``log`` with another problem or other ``[gp]`` settings (overrides included).
+
+    Both a resume (:func:`resume_state`) and a restart of a log with no complete
+    generation need it: either way the run must be the logged one.
+
+    Raises
+    ------
+    RunLogError
+        Naming the problem hashes, or the ``[gp]`` settings that differ.
+    """
+    logged_hash = str(log.run["problem_hash"])
+    if logged_hash != problem_hash(problem):
+        raise RunLogError(f"{log.path} was written for problem {printable(logged_hash[:12])}, "
+                          f"not this one ({problem_hash(problem)[:12]}): resume with the same configuration")
+    logged_gp, gp = log.settings.get("gp"), plain(gp_settings)
+    if logged_gp != gp:
+        changed = sorted(k for k in gp if not isinstance(logged_gp, dict) or logged_gp.get(k) != gp[k])
+        raise RunLogError(f"{log.path} was written with other [gp] settings ({', '.join(changed)}): "
+                          f"resume with the same configuration and overrides")
 
 
 def check_resumable(log: RunLog) -> None:
@@ -496,5 +528,5 @@ def _refusal(log: RunLog, damage: Damage) -> str:
 
 
 __all__ = ["CorruptLogError", "GenerationRow", "LoggedMessage", "RESUME_TOPICS", "ResumeState", "RunLog", "RunLogError",
-           "check_resumable", "format_replay",
+           "check_resumable", "check_same_run", "format_replay",
            "front_publication", "publish_replay", "read_run_log", "replay_json", "resume_state"]

@@ -40,7 +40,10 @@ so that it resumes as a killed run's does. Any other failure finishes the log as
 population with its costs, the random state, the generation counter and the cache are
 restored from the log, whose history is copied into the new log, and the front is
 byte-identical to the uninterrupted run's. A log with no complete generation (killed in
-generation 0) restarts the run from its configuration and seed (a fresh run's front).
+generation 0) restarts the run from its configuration and seed (a fresh run's front);
+one damaged where a resume reads is refused first, whatever generations are left
+(:func:`coordinator.replay.check_resumable`: damage may be what cost them), and either
+way the run must be the logged one (:func:`coordinator.replay.check_same_run`).
 :func:`logged_search_config` gives a logged run's configuration, for a resume without
 the configuration file (``crystalbox run --resume LOG --out DIR``).
 
@@ -72,8 +75,7 @@ from crystalbox.evaluator import Evaluator
 from crystalbox.expression import ControlLaw
 from crystalbox.io.bus import DEFAULT_ROUTER_ENDPOINT, Bus
 from crystalbox.io.dispatch import DispatchedEvaluator, NoWorkers
-from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource, problem_hash
-from crystalbox.io.runlog import LogKind, read_log
+from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource
 from crystalbox.problem import Problem
 
 from .evolution import Scored
@@ -81,9 +83,9 @@ from .observers import (Broadcast, FrontFilesObserver, GenerationRecord, LogProm
                         ProgressObserver, RunLogObserver, SearchObserver)
 from .pool import WORKER_START_TIMEOUT, PoolEvaluator, RunError, WorkerPool
 from .publication import publish_front
-from .replay import ResumeState, RunLogError, read_run_log, resume_state
+from .replay import ResumeState, check_resumable, check_same_run, read_run_log, resume_state
 from crystalbox.io.rundir import OutputWriteError, RunDirectory, resume_command, sync_file
-from .runlog import RunLogWriter, TrajectoryLike, plain, run_record
+from .runlog import RunLogWriter, TrajectoryLike, run_record
 from .search import SearchOutcome, search
 from .settings import RunSettings, SearchConfig
 from .settings import logged_search_config as settings_logged_search_config
@@ -159,6 +161,9 @@ def run(config: SearchConfig, settings: RunSettings, *, evaluator: Evaluator | N
     coordinator.pool.RunError
         If no local worker comes up within ``WORKER_START_TIMEOUT``, all of them die, or
         no worker is connected for ``settings.worker_wait`` seconds (with the resume command).
+    crystalbox.io.runlog.CorruptLogError
+        If ``settings.resume`` is damaged where a resume reads (also when it holds no
+        complete generation: the damage may have held some), naming the last good generation.
     coordinator.replay.RunLogError
         If ``settings.resume`` is not a run log of this problem and these settings.
     ValueError
@@ -181,11 +186,16 @@ def run(config: SearchConfig, settings: RunSettings, *, evaluator: Evaluator | N
 def logged_search_config(path: str | Path) -> tuple[SearchConfig, str | None]:
     """The configuration of the run logged at ``path`` (overrides included) and its TOML text as logged.
 
-    For ``crystalbox run --resume LOG`` without the configuration file: only the log's
-    ``/run`` record is decoded (:func:`coordinator.settings.logged_search_config`).
+    For ``crystalbox run --resume LOG`` without the configuration file: the configuration
+    is rebuilt from the log's ``/run`` record (:func:`coordinator.settings.logged_search_config`).
+    Damage elsewhere in the log is not this function's concern: the resume itself refuses
+    a log damaged where it reads, with the last good generation
+    (:func:`coordinator.replay.check_resumable`).
 
     Raises
     ------
+    crystalbox.io.runlog.CorruptLogError
+        If the /run record is lost to damage.
     coordinator.replay.RunLogError
         If the file is not a run log.
     crystalbox.errors.ConfigError
@@ -193,11 +203,8 @@ def logged_search_config(path: str | Path) -> tuple[SearchConfig, str | None]:
     OSError
         If it cannot be read.
     """
-    contents = read_log(path, LogKind.RUN, topics=("/run",))
-    records = contents.records("/run")
-    if not records:
-        raise RunLogError(f"{path}: the log holds no /run record")
-    return settings_logged_search_config(records[0], str(path)), records[0].get("config_toml")
+    log = read_run_log(path, analysis=False)
+    return settings_logged_search_config(log.run, str(path)), log.config_toml
 
 
 def _run_in(directory: RunDirectory, config: SearchConfig, settings: RunSettings, *, evaluator: Evaluator | None,
@@ -228,7 +235,8 @@ def _run_in(directory: RunDirectory, config: SearchConfig, settings: RunSettings
     watching: list[SearchObserver] = [front_files]  # first: the front is on disk before the log's end
     if log is not None:
         watching += [RunLogObserver(log.writer, run_id=run_id, trajectories=preparing,
-                                    points=settings.trajectory_points, preview_points=settings.preview_points),
+                                    points=settings.trajectory_points, preview_points=settings.preview_points,
+                                    directory=directory),
                      log.promotion]
     if progress is not None:
         watching.append(ProgressObserver(progress))
@@ -277,11 +285,12 @@ def _resume_from(path: Path | None, problem: Problem, config: SearchConfig) -> R
     if path is None:
         return None
     log = read_run_log(path, analysis=False)
+    # Before looking at the generations: damage may have cost them, and a log whose only
+    # generations were lost must be refused, not restarted (in place, that would drop them).
+    check_resumable(log)
+    check_same_run(log, problem, config.gp)
     if log.generations:
         return resume_state(log, problem, config.gp)
-    if log.run["problem_hash"] != problem_hash(problem) or log.settings.get("gp") != plain(config.gp):
-        raise RunLogError(f"{path} was written for another problem or other [gp] settings: "
-                          f"resume with the same configuration and overrides")
     logger.warning("%s holds no complete generation: the run starts again from its configuration and seed %d",
                    path, config.gp.seed)
     return None
@@ -359,9 +368,11 @@ class _RunLogFile:
         """
         try:
             self.writer.close()
-        except OSError as error:
+        except Exception as error:  # noqa: BLE001 - after a failed write, the writer may fail in any way
+            # (the MCAP library on a stream whose flush failed): the first error is the one to report.
             logger.warning("cannot finish %s (%s): cutting it back to its last complete generation",
-                           self.directory.current_log, error.strerror or error)
+                           self.directory.current_log,
+                           (error.strerror if isinstance(error, OSError) else None) or repr(error))
             cut = True
         if cut:
             self._cut_back()

@@ -191,11 +191,14 @@ def load_search_config(path: str | Path) -> SearchConfig:
 def logged_search_config(run: Mapping[str, Any], where: str) -> SearchConfig:
     """The configuration a logged run searched with, overrides included, from its ``/run`` record.
 
-    ``crystalbox run --resume LOG`` without a configuration file runs with this. The
-    problem comes from ``settings.search_problem`` (the canonical wire form, validated as a
-    peer's problem is), the GP from ``settings.gp`` (as :func:`coordinator.runlog.plain`
-    wrote it); the result is checked to give back exactly the logged ``settings.problem``,
-    ``settings.gp`` and ``problem_hash``, so that a resume from it is the logged run.
+    ``crystalbox run --resume LOG`` without a configuration file runs with this. A log is
+    a file and may have been edited or damaged: it is validated as a configuration file
+    is. The problem comes from ``settings.search_problem`` (the canonical wire form,
+    validated as a peer's problem is), ``[gp]`` from ``settings.gp`` read as the ``[gp]``
+    table of a configuration file (:func:`gp_settings`: every key known, every value in
+    range), its constant fit being the search problem's; the result must give back exactly
+    the logged ``settings.problem``, ``settings.gp`` and ``problem_hash``, so that a resume
+    from it is the logged run.
 
     Parameters
     ----------
@@ -207,46 +210,32 @@ def logged_search_config(run: Mapping[str, Any], where: str) -> SearchConfig:
     Raises
     ------
     ConfigError
-        If the record does not rebuild into the configuration it describes.
+        If the record does not rebuild into the configuration it describes, or holds a
+        value a configuration file may not (naming the key).
     """
     from .runlog import plain  # here: coordinator.runlog imports this module
 
     try:
         settings = run["settings"]
         search_problem = problem_from_wire(settings["search_problem"])
-        gp = _gp_from_record(settings["gp"])
+        logged_gp = settings["gp"]
+        if not isinstance(logged_gp, Mapping):
+            raise TypeError(f"settings.gp must be a map, got {type(logged_gp).__name__}")
+        # As TOML holds it: no null (an unset target is left out), the enums by value.
+        table = {str(name): value for name, value in logged_gp.items() if value is not None}
+        gp = gp_settings(ProblemConfig(problem=search_problem, constant_fit=search_problem.constant_fit,
+                                       gp_table=table))
         config = SearchConfig(problem=dataclasses.replace(search_problem, constant_fit=ConstantFit()), gp=gp,
                               description=str(settings.get("description", "")))
-        same = (plain(config.problem) == settings["problem"] and plain(config.gp) == settings["gp"]
+        same = (plain(config.problem) == settings["problem"] and plain(config.gp) == logged_gp
                 and problem_hash(config.search_problem) == run["problem_hash"])
     except (CrystalboxError, KeyError, TypeError, ValueError) as error:
         raise ConfigError(f"{where}: cannot rebuild the logged configuration ({error}); "
                           f"give the configuration file as well"[:400]) from None
     if not same:
         raise ConfigError(f"{where}: the logged configuration does not rebuild into the logged problem and [gp] "
-                          f"(written by another version?); give the configuration file as well")
+                          f"(edited, or written by another version?); give the configuration file as well")
     return config
-
-
-def _gp_from_record(record: object) -> GPSettings:
-    """:class:`GPSettings` from its logged form (enums by value); every field, typed as logged."""
-    if not isinstance(record, Mapping):
-        raise TypeError("settings.gp must be a map")
-    fields = {field.name: field for field in dataclasses.fields(GPSettings)}
-    unknown = sorted(set(record) - set(fields))
-    missing = sorted(name for name, field in fields.items()
-                     if name not in record and field.default is dataclasses.MISSING)
-    if unknown or missing:
-        raise ValueError(f"settings.gp: unknown {unknown}, missing {missing}")
-    values: dict[str, Any] = {}
-    for name, value in record.items():
-        default = fields[name].default
-        if isinstance(default, enum.Enum):
-            value = type(default)(value)
-        elif isinstance(value, bool) or not isinstance(value, (int, float, type(None))):
-            raise TypeError(f"settings.gp.{name} must be a number, got {type(value).__name__}")
-        values[name] = value
-    return GPSettings(**values)
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -290,7 +279,8 @@ class RunSettings:
         :class:`~coordinator.pool.RunError` naming the endpoint, the local workers that
         exited and the resume command; the log is finished and resumable). None: it waits
         as long as it takes, warning periodically. It sets the dispatcher's
-        ``DispatchSettings.worker_wait``.
+        ``DispatchSettings.worker_wait``. Refused for a run in process (``workers=0``
+        without ``no_workers``), which has no worker to wait for.
     insecure
         Allow a non-loopback ``listen`` endpoint without TLS (refused otherwise).
 
@@ -336,6 +326,9 @@ class RunSettings:
                                              or not isinstance(self.worker_wait, (int, float))
                                              or not math.isfinite(self.worker_wait) or self.worker_wait <= 0):
             raise ConfigError(f"worker_wait must be a number of seconds > 0, got {self.worker_wait!r}")
+        if self.worker_wait is not None and self.in_process:
+            raise ConfigError("worker_wait (--worker-wait) bounds the wait for workers over the bus; workers=0 "
+                              "(--workers 0) evaluates in this process, with no worker to wait for: drop one of them")
         if self.measure is not None and not isinstance(self.measure, FrequencyMeasure):
             known = [m.value for m in FrequencyMeasure]
             if self.measure not in known:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
 import sys
@@ -15,6 +14,8 @@ from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
 from .common import add_measure_argument, add_namespace_argument, say
 
 if TYPE_CHECKING:
+    from coordinator import RunSettings, SearchConfig
+
     from ..io.rundir import RunDirectory
 
 
@@ -45,7 +46,7 @@ def add_commands(commands) -> None:
                     "run again from its configuration and seed")
     rn.add_argument("--worker-wait", type=_seconds, metavar="S",
                     help="fail the run (its log resumable) after S seconds with no worker connected "
-                    "(default: wait, warning every few seconds)")
+                    "(default: wait, warning every few seconds); for runs over the bus, refused with --workers 0")
     rn.add_argument("--insecure", action="store_true",
                     help="allow a non-loopback --listen without TLS")
     rn.add_argument("--analyze", action="store_true",
@@ -220,28 +221,17 @@ def _seconds(text: str) -> float:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    from ..io.rundir import RunDirectory
-
-    with contextlib.ExitStack() as held:
-        # The run directory is held before anything in it is touched and before the services
-        # are even imported (seconds on a loaded machine): a second run on it fails at once.
-        # Without --out the directory's name needs the configuration (a new, time-stamped one).
-        directory = None if args.out is None else held.enter_context(RunDirectory(args.out))
-        return _run_held(args, directory, held)
-
-
-def _run_held(args: argparse.Namespace, directory: RunDirectory | None, held: contextlib.ExitStack) -> int:
     from coordinator import RunSettings, load_search_config
-    from coordinator import run as run_search
     from coordinator.run import logged_search_config
-    from workers import LocalEvaluator
-    from workers.fast import fast_trajectory, warm_up
 
     from ..errors import ConfigError
-    from ..io.processes import stop_processes
     from ..io.rundir import RunDirectory
-    from .analysis import finish_analysis, start_analysis_service
 
+    # Everything that can be checked without the run directory is checked before it is
+    # touched (the configuration loads, the options and overrides are valid): a typo
+    # leaves no directory behind. The directory is held next, before the workers'
+    # kernel and the analysis service are loaded (seconds on a loaded machine), so that
+    # a second run on it fails without that wait.
     if args.config is not None:
         config = load_search_config(args.config)
         config_toml = Path(args.config).read_text(encoding="utf-8")
@@ -256,8 +246,27 @@ def _run_held(args: argparse.Namespace, directory: RunDirectory | None, held: co
                            worker_wait=args.worker_wait, insecure=args.insecure)
     if args.analyze and settings.in_process:
         raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
-    if directory is None:
-        directory = held.enter_context(RunDirectory(settings.out_dir))
+    with RunDirectory(settings.out_dir) as directory:
+        try:
+            return _run_held(args, config, settings, directory)
+        except BaseException:
+            # A run that failed before it started (a resume refused, a busy port, Ctrl-C while
+            # the kernel loads) leaves no directory it created; one with anything in it stays.
+            directory.discard_unused()
+            raise
+
+
+def _run_held(args: argparse.Namespace, config: SearchConfig, settings: RunSettings,
+              directory: RunDirectory) -> int:
+    """``crystalbox run`` in its held run directory, with its configuration and settings checked."""
+    from coordinator import run as run_search
+    from workers import LocalEvaluator
+    from workers.fast import fast_trajectory, warm_up
+
+    from ..io.processes import stop_processes
+    from .analysis import finish_analysis, start_analysis_service
+
+    out = settings.out_dir
     if args.no_workers:  # show remote workers joining and leaving while the run waits for them
         logging.getLogger("crystalbox.io.dispatch").setLevel(logging.INFO)
     # Compile the kernel once, here, before any child starts: on a cold numba cache every
@@ -297,17 +306,20 @@ def replay_command(args: argparse.Namespace) -> int:
     from coordinator import RunLogError, format_replay, read_run_log, replay_json
     from coordinator.replay import publish_replay
 
+    from ..terminal import printable
+
     log = read_run_log(args.run_log)
     if args.publish:
         receipts = publish_replay(log, args.connect, namespace=args.namespace)
-        taken = ", ".join(r.receiver for r in receipts) or "no receiver answered"
-        print(f"final front of run {log.run_id} published on {args.connect}: {taken}")
+        # The run id is read from the file and the receivers name themselves over the bus: labels, shown safely.
+        taken = ", ".join(printable(r.receiver, max_chars=200) for r in receipts) or "no receiver answered"
+        print(f"final front of run {printable(log.run_id)} published on {args.connect}: {taken}")
         return 0
     if args.json:
         print(json.dumps(replay_json(log), indent=1))
         return 0
     try:
-        print(format_replay(log, generation=args.generation), end="")
+        print(format_replay(log, generation=args.generation), end="")  # its texts from the file shown safely
     except ValueError as error:
         raise RunLogError(str(error)) from None
     return 0

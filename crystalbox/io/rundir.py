@@ -16,7 +16,11 @@ What it guarantees, for the files a user keeps (the log is the record of days of
   :class:`RunDirectoryBusy` naming that holder. The kernel drops the lock when its process
   ends, however it ends (a SIGKILLed run leaves no stale lock, only a stale description
   that the next holder overwrites). Child processes do not inherit it (Python opens
-  descriptors non-inheritable, PEP 446).
+  descriptors non-inheritable, PEP 446). The description is best effort (a disk too full
+  for it must not stop a resume): the lock alone is what excludes.
+- **A run that never started leaves no directory behind.** A command whose run fails
+  before it starts calls :meth:`RunDirectory.discard_unused`: a directory the holder
+  created, holding nothing but the lock, is removed (with the parents it created).
 - **A log is replaced only by a running run's log.** The run writes ``run.mcap.partial``
   and :meth:`RunDirectory.promote_log` renames it onto ``run.mcap`` (after an fsync, and
   the directory's after the rename), which the run does once its first evaluations are
@@ -54,6 +58,7 @@ from ..errors import CrystalboxError
 logger = logging.getLogger(__name__)
 
 LOCK_NAME = ".lock"
+_LOCK_ATTEMPTS = 20  # the lock file replaced under us this often in a row: give up
 LOG_NAME = "run.mcap"
 PARTIAL_SUFFIX = ".partial"
 
@@ -130,13 +135,15 @@ class RunDirectory:
     RunDirectoryBusy
         From ``__enter__``, if another run holds the directory.
     OSError
-        If the directory or its lock file cannot be created.
+        If the directory or its lock file cannot be created (a lock that cannot describe
+        its holder, on a full disk, is only a warning).
     """
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         self._lock_fd: int | None = None
         self.promoted = False
+        self.created: tuple[Path, ...] = ()  # directories __enter__ created: the run directory, missing parents
 
     # ------------------------------------------------------------------ the lock
 
@@ -151,9 +158,33 @@ class RunDirectory:
     def __enter__(self) -> RunDirectory:
         if self._lock_fd is not None:
             raise RuntimeError(f"{self.path} is already held by this RunDirectory")
-        self.path.mkdir(parents=True, exist_ok=True)
+        missing = [self.path, *self.path.parents]
+        missing = missing[:next((i for i, p in enumerate(missing) if p.exists()), len(missing))]
+        for _ in range(_LOCK_ATTEMPTS):
+            self.path.mkdir(parents=True, exist_ok=True)
+            fd = self._locked_fd()
+            if fd is not None:
+                break
+        else:  # a holder removing the directory each time we open its lock: not a case that arises
+            raise RunDirectoryError(f"cannot lock {self.lock_path}: it is removed as fast as it is created")
+        self.created = tuple(p for p in missing if p.is_dir())
+        self._describe(fd)
+        self._lock_fd = fd
+        return self
+
+    def _locked_fd(self) -> int | None:
+        """The lock file open and flocked; None if it was removed between the open and the lock (try again).
+
+        A holder whose run never started removes the directory it created
+        (:meth:`discard_unused`) while it still holds the lock: whoever opened the old file
+        and waited for it holds a lock on a file nobody else can find, so it checks that
+        its file is still the one at the path.
+        """
         # Opened without O_TRUNC: the holder's description must survive a failed attempt.
-        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        except FileNotFoundError:  # the directory was removed under us
+            return None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -165,16 +196,32 @@ class RunDirectory:
             os.close(fd)
             raise
         try:
-            description = {"pid": os.getpid(), "host": socket.gethostname(),
-                           "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-                           "command": " ".join(shlex.quote(a) for a in sys.argv)[:1000]}
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, (json.dumps(description) + "\n").encode("utf-8"), 0)
-        except BaseException:
+            found = os.stat(self.lock_path)
+        except FileNotFoundError:
+            found = None
+        held = os.fstat(fd)
+        if found is None or (found.st_dev, found.st_ino) != (held.st_dev, held.st_ino):
             os.close(fd)
-            raise
-        self._lock_fd = fd
-        return self
+            return None
+        return fd
+
+    def _describe(self, fd: int) -> None:
+        """Write the holder's description into the lock (best effort: the lock is what excludes)."""
+        description = {"pid": os.getpid(), "host": socket.gethostname(),
+                       "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                       "command": " ".join(shlex.quote(a) for a in sys.argv)[:1000]}
+        text = (json.dumps(description) + "\n").encode("utf-8")
+        try:
+            os.pwrite(fd, text, 0)
+            os.ftruncate(fd, len(text))  # the end of a longer stale description
+        except OSError as error:
+            # A nearly full disk must not stop the run (a resume, say): the lock still excludes
+            # a second run, whose message then cannot name this one (nor a stale holder).
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+            logger.warning("cannot describe this run in %s (%s): the directory is held all the same, but a second "
+                           "run on it will not be told which run holds it", self.lock_path,
+                           error.strerror or error)
 
     @staticmethod
     def _holder(fd: int) -> str:
@@ -193,8 +240,39 @@ class RunDirectory:
         if fd is None:
             return
         with contextlib.suppress(OSError):
-            os.ftruncate(fd, 0)  # no holder any more; the file stays (removing it would race the next holder)
+            os.ftruncate(fd, 0)  # no holder any more; the file stays (see discard_unused for when it goes)
         os.close(fd)  # releases the flock
+
+    def discard_unused(self) -> bool:
+        """Remove the directory this holder created, if nothing but its lock is in it (a run that never started).
+
+        For a command that failed before its run started (a resume refused, a port in use):
+        ``--out DIR`` did not exist, and it must not be left behind, empty. Only what
+        :meth:`__enter__` created goes (the directory and the parents it made), and only
+        when it holds no file but the lock (empty directories apart): a worker log, a
+        run log, anything else keeps all of it. The lock file is removed while it is still
+        held (a run waiting for it sees it gone and takes a new one, :meth:`_locked_fd`).
+
+        Returns
+        -------
+        bool
+            Whether the directory was removed.
+        """
+        self._check_held()
+        if self.path not in self.created:
+            return False
+        inside = sorted(self.path.rglob("*"), key=lambda p: len(p.parts), reverse=True)
+        if any(p != self.lock_path and not (p.is_dir() and not p.is_symlink()) for p in inside):
+            return False
+        try:
+            self.lock_path.unlink()
+            for directory in [p for p in inside if p != self.lock_path] + list(self.created):
+                directory.rmdir()  # deepest first; fails (and stops) if anything appeared in it meanwhile
+        except OSError as error:
+            logger.debug("leaving %s: %s", self.path, error)
+            return not self.path.exists()
+        logger.info("removed %s: the run never started and nothing was written to it", self.path)
+        return True
 
     # ------------------------------------------------------------------ the log
 

@@ -174,18 +174,20 @@ def test_observers_see_the_loop_in_order_and_the_log_is_one_of_them(short_sync, 
 def test_a_non_loopback_listen_needs_tls_or_insecure(short_sync, tmp_path):
     """Off loopback without TLS the run's router is refused before anything listens; ``insecure`` lets it past.
 
-    192.0.2.1 (TEST-NET-1) is no address of this host: with ``insecure`` the router gets past
-    the check and fails to bind, so nothing ever listens off loopback here.
+    Nothing here binds an address other than 127.0.0.1 (tests/security/test_open_bus.py
+    checks the refusal and the warning in full): the refused run never opens a socket,
+    and the check the run's router makes passes the same endpoint once ``insecure``.
     """
     from crystalbox.cli import build_parser
-    from crystalbox.io.bus import BusConfigError, BusConnectError
+    from crystalbox.io.bus import OPEN_BUS, BusConfigError, check_listen_endpoints
 
     listen = "tcp/192.0.2.1:7447"
     with pytest.raises(BusConfigError, match="refusing to listen on tcp/192.0.2.1:7447 without TLS"):
         run(short_sync, RunSettings(out_dir=tmp_path / "refused", workers=1, listen=listen))
-    with pytest.raises(BusConnectError, match="cannot start a router on tcp/192.0.2.1:7447"):
-        run(short_sync, RunSettings(out_dir=tmp_path / "insecure", workers=1, listen=listen, insecure=True))
-    assert [path.name for path in (tmp_path / "insecure").iterdir()] == [".lock"]  # no log was started
+    assert [path.name for path in (tmp_path / "refused").iterdir()] == [".lock"]  # no log was started
+    assert [e.text for e in check_listen_endpoints(listen, OPEN_BUS, insecure=True)] == [listen]
+    with pytest.raises(BusConfigError, match="without TLS"):
+        check_listen_endpoints(listen, OPEN_BUS)
     parser = build_parser()
     assert parser.parse_args(["run", "x.toml", "--insecure"]).insecure
     assert not parser.parse_args(["run", "x.toml"]).insecure

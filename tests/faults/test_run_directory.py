@@ -2,14 +2,18 @@
 
 Real runs on a short sync problem, in process (``workers=0``) where the item is not about
 the bus; real processes where it is about processes (a second run on the directory, a
-file size limit); real MCAP files read back with the project's reader.
+file size limit at the end of a run); real MCAP files read back with the project's reader.
+A full disk is the kernel's own: ``/dev/full`` (ENOSPC), or ``RLIMIT_FSIZE`` (EFBIG, with
+SIGXFSZ ignored), set in this process for the moment of the write it is to fail.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -18,11 +22,11 @@ from pathlib import Path
 
 import pytest
 
-from coordinator import Progress, RunSettings, load_search_config, read_run_log, run
+from coordinator import Progress, RunSettings, SearchObserver, load_search_config, read_run_log, run
 from crystalbox.io.rundir import OutputWriteError, RunDirectory, RunDirectoryBusy
 from crystalbox import cli
 from crystalbox.errors import CrystalboxError
-from crystalbox.io.runlog import read_log
+from crystalbox.io.runlog import LogWriter, read_log
 from workers import LocalEvaluator
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -280,6 +284,157 @@ def test_a_file_size_limit_at_the_end_of_the_log_leaves_the_front_and_a_resumabl
     finished = read_run_log(out / "run.mcap")
     assert finished.front is not None and finished.trajectories and not finished.truncated
     assert (out / "front.json").read_bytes() == reference.front_json.read_bytes()
+
+
+class _FileSizeLimit(SearchObserver):
+    """Limits this process's file size (RLIMIT_FSIZE) to the log's size once ``generation`` is told.
+
+    Told after the log's observers (``run(observers=...)``): the log is flushed and in
+    place; the next generation's chunk, written ``headroom`` bytes past it, fails with
+    EFBIG (SIGXFSZ ignored), as a disk that fills mid-run fails with ENOSPC.
+    """
+
+    def __init__(self, log: Path, generation: int, headroom: int) -> None:
+        self.log, self.generation, self.headroom = log, generation, headroom
+        self.complete_size: int | None = None
+
+    def generation_told(self, told) -> None:
+        if told.generation == self.generation:
+            self.complete_size = self.log.stat().st_size
+            resource.setrlimit(resource.RLIMIT_FSIZE, (self.complete_size + self.headroom,
+                                                       resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
+
+
+@contextlib.contextmanager
+def _file_size_limit_restored():
+    """SIGXFSZ ignored, and RLIMIT_FSIZE back as it was at the end (however the block ends)."""
+    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
+    previous = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+        signal.signal(signal.SIGXFSZ, previous)
+
+
+def _limited_run(config, out: Path, limit: _FileSizeLimit):
+    with _file_size_limit_restored(), pytest.raises(OutputWriteError) as caught:
+        run(config, RunSettings(out_dir=out, workers=0, **OVERRIDES), evaluator=LocalEvaluator(), observers=[limit])
+    return str(caught.value)
+
+
+def test_a_file_size_limit_crossed_mid_run_names_the_log_the_user_has_and_it_resumes(config, reference, tmp_path):
+    """EFBIG writing generation 2, after the log was renamed into place: the error names ``run.mcap``.
+
+    Before the fix it named ``run.mcap.partial``, the name the writer opened and a file
+    that no longer exists.
+    """
+    out = tmp_path / "run"
+    limit = _FileSizeLimit(out / "run.mcap", generation=1, headroom=1000)
+    message = _limited_run(config, out, limit)
+    assert "\n" not in message and "partial" not in message, message
+    assert message.startswith(f"cannot write {out / 'run.mcap'}: File too large; the log {out / 'run.mcap'} holds "
+                              f"the run up to generation 1: resume with "
+                              f"`crystalbox run --resume {out / 'run.mcap'} --out {out}`"), message
+    # Cut back to the end of generation 1 (the torn chunk of generation 2 gone): it resumes as a killed run's log.
+    assert (out / "run.mcap").stat().st_size == limit.complete_size and _no_partial_files(out)
+    log = read_run_log(out / "run.mcap")
+    assert [r.generation for r in log.generations] == [0, 1] and not log.damage and log.front is None
+    resumed = run(config, RunSettings(out_dir=out, workers=0, resume=out / "run.mcap", **OVERRIDES),
+                  evaluator=LocalEvaluator())
+    assert resumed.front_json.read_bytes() == reference.front_json.read_bytes()
+
+
+def test_a_writer_that_fails_otherwise_as_it_closes_does_not_hide_the_write_error(config, reference, tmp_path,
+                                                                                  monkeypatch, log_event):
+    """The same failed write, and the log's close after it raising a ValueError instead of an OSError.
+
+    The MCAP library's close after a failed flush is not bound to fail with an OSError
+    (a closed stream raises ValueError): the writer's real close runs, and its failure is
+    re-raised as a ValueError. Before the fix that ValueError escaped in place of the
+    one-line write error, and the log was not cut back to its last complete generation.
+    """
+    real_close = LogWriter.close
+
+    def close_failing_otherwise(writer: LogWriter) -> None:
+        try:
+            real_close(writer)
+        except OSError as error:
+            raise ValueError("I/O operation on closed file.") from error
+
+    monkeypatch.setattr(LogWriter, "close", close_failing_otherwise)
+    out = tmp_path / "run"
+    limit = _FileSizeLimit(out / "run.mcap", generation=1, headroom=1000)
+    with log_event("coordinator.run", "cannot finish") as warned:
+        message = _limited_run(config, out, limit)
+    assert message.startswith(f"cannot write {out / 'run.mcap'}: File too large; the log {out / 'run.mcap'} holds "
+                              f"the run up to generation 1"), message
+    assert warned.messages and "ValueError('I/O operation on closed file.')" in warned.messages[0]
+    assert (out / "run.mcap").stat().st_size == limit.complete_size
+    monkeypatch.undo()
+    assert [r.generation for r in read_run_log(out / "run.mcap").generations] == [0, 1]
+    resumed = run(config, RunSettings(out_dir=out, workers=0, resume=out / "run.mcap", **OVERRIDES),
+                  evaluator=LocalEvaluator())
+    assert resumed.front_json.read_bytes() == reference.front_json.read_bytes()
+
+
+def test_a_disk_too_full_to_describe_the_lock_holder_does_not_stop_a_resume(config, reference, tmp_path, log_event):
+    """The lock file is ``/dev/full``: its holder's description fails with a real ENOSPC.
+
+    The lock is still taken (a second holder is refused, without a name) and the resume
+    runs to the uninterrupted run's front. Before the fix the ENOSPC aborted the run.
+    """
+    out = tmp_path / "run"
+    log = _cut(reference.run_log, out / "run.mcap", generations=2)
+    (out / ".lock").symlink_to("/dev/full")
+    with log_event("crystalbox.io.rundir", "cannot describe this run") as warned:
+        with RunDirectory(out) as held:
+            with pytest.raises(RunDirectoryBusy, match="another run .it has not described itself yet."):
+                RunDirectory(out).__enter__()
+            resumed = run(config, RunSettings(out_dir=out, workers=0, resume=log, **OVERRIDES),
+                          evaluator=LocalEvaluator(), directory=held)
+    assert len(warned.messages) == 1 and "No space left on device" in warned.messages[0]
+    assert resumed.front_json.read_bytes() == reference.front_json.read_bytes()
+    assert (out / ".lock").is_symlink() and os.path.exists("/dev/full")
+
+
+# ----------------------------------------------------------------------------- the command checks before it locks
+
+
+@pytest.mark.parametrize(("arguments", "message"), [
+    (["{missing}"], "cannot read"),
+    (["{config}", "--population", "1"], "population must be >= 2, got 1"),
+    (["{config}", "--workers", "0", "--worker-wait", "5"], "worker_wait (--worker-wait) bounds the wait for workers"),
+    (["{config}", "--workers", "0", "--analyze"], "--analyze receives the front over the bus"),
+])
+def test_a_command_refused_for_its_arguments_leaves_no_run_directory(short_toml, tmp_path, capsys, arguments,
+                                                                    message):
+    """A typo (a missing file, a bad override, options that do not go together): exit 2 and no directory.
+
+    Before the fix the directory and its lock were created before the configuration was
+    loaded, and ``--worker-wait`` with ``--workers 0`` was silently ignored.
+    """
+    out = tmp_path / "new" / "run"
+    given = [a.format(missing=tmp_path / "missing.toml", config=short_toml) for a in arguments]
+    assert cli.main(["run", *given, "--out", str(out)]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_run_that_fails_before_it_starts_removes_the_directory_it_created_only(reference, tmp_path, capsys):
+    """A resume refused (other overrides) into a new ``--out``: removed with the parents made for it; others stay."""
+    log = _cut(reference.run_log, tmp_path / "old" / "run.mcap", generations=2)
+    fresh = tmp_path / "new" / "deeper" / "run"
+    assert cli.main(["run", "--resume", str(log), "--out", str(fresh), "--workers", "0", "--population", "12"]) == 2
+    assert "population" in capsys.readouterr().err and not (tmp_path / "new").exists()
+    existing = tmp_path / "existing"
+    existing.mkdir()
+    assert cli.main(["run", "--resume", str(log), "--out", str(existing), "--workers", "0", "--population", "12"]) == 2
+    assert [p.name for p in existing.iterdir()] == [".lock"]  # it was there before: it stays
+    with RunDirectory(tmp_path / "kept") as held:  # anything but the lock in it: kept
+        (held.path / "notes.txt").write_text("mine\n")
+        assert not held.discard_unused()
+    assert (tmp_path / "kept" / "notes.txt").read_text() == "mine\n"
 
 
 # ----------------------------------------------------------------------------- --resume LOG --out DIR

@@ -103,3 +103,18 @@ def test_no_worker_ever_fails_the_command_after_worker_wait_naming_the_endpoint(
     bad = subprocess.run([str(CRYSTALBOX), "run", str(short_toml), "--worker-wait", "0", "--out", str(out)],
                          cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "expected a number of seconds > 0, got '0'" in bad.stderr
+
+
+def test_worker_wait_is_refused_for_a_run_in_process(tmp_path):
+    """``--worker-wait`` with ``--workers 0``: no worker to wait for, refused (before: silently ignored).
+
+    With ``--no-workers`` the run waits for remote workers (whatever ``--workers`` says): allowed.
+    """
+    from crystalbox.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"worker_wait \(--worker-wait\) .* workers=0 \(--workers 0\) evaluates in "
+                                          r"this process"):
+        RunSettings(out_dir=tmp_path, workers=0, worker_wait=WORKER_WAIT)
+    assert RunSettings(out_dir=tmp_path, workers=0, no_workers=True, worker_wait=WORKER_WAIT).worker_wait == WORKER_WAIT
+    assert RunSettings(out_dir=tmp_path, workers=2, worker_wait=WORKER_WAIT).worker_wait == WORKER_WAIT
+    assert not tmp_path.joinpath(".lock").exists()  # settings alone touch no directory
