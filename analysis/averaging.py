@@ -92,6 +92,24 @@ def model_parameter_names(size: int) -> tuple[str, ...]:
     return (*names, "c1", "c2", REFERENCE_FREQUENCY)
 
 
+#: Names the analysis continues in besides the law's own constants and the model's
+#: parameters (:mod:`analysis.parameters`): the coupling ``c`` (= ``c2``), ``c1``, the
+#: detuning ``delta_omega``. A law constant named so would be confused with them.
+CONTINUATION_NAMES = ("c", "c1", "c2", "delta_omega")
+
+
+def reserved_constant_names(size: int) -> frozenset[str]:
+    """Names a law constant may not have in the analysis of an ``size``-oscillator problem.
+
+    The model's parameters, the averaged system's amplitudes, phases and time, and the
+    continuation parameters (:data:`CONTINUATION_NAMES`); ``gamma`` is not among them: a
+    law constant named so is the gain continued in (:func:`analysis.parameters.gain_law`).
+    """
+    reserved = set(model_parameter_names(size)) | {amplitude_name(j) for j in range(size)}
+    reserved |= {phase_name(j) for j in range(1, size)} | {"tau", "C_tau", "S_tau"}
+    return frozenset(reserved | set(CONTINUATION_NAMES))
+
+
 def model_parameter_values(problem: Problem) -> dict[str, float]:
     """Values of :func:`model_parameter_names` for a problem (ω_ref = mean ω_j)."""
     network = problem.network
@@ -399,11 +417,11 @@ def average(
     size = problem.network.size
     expression = prepared.expression
     sensors = sensor_symbols(expression)
-    reserved = set(model_parameter_names(size)) | {amplitude_name(j) for j in range(size)}
-    reserved |= {phase_name(j) for j in range(1, size)} | {"tau", "C_tau", "S_tau"}
+    reserved = reserved_constant_names(size)
     clash = sorted(name for name, _ in prepared.law.constants if name in reserved)
     if clash:
-        raise ExpressionError(f"law constant(s) {', '.join(clash)} clash with names of the averaged model")
+        raise ExpressionError(f"law constant(s) {', '.join(clash)} clash with names of the averaged model or of its "
+                              f"continuation parameters ({', '.join(CONTINUATION_NAMES)}); rename the constant")
     polynomial = not sensors or expression.is_polynomial(*sensors)
     if method is AveragingMethod.AUTO:
         method = AveragingMethod.SYMBOLIC if polynomial else AveragingMethod.NUMERICAL

@@ -28,6 +28,8 @@ import math
 import multiprocessing
 import multiprocessing.connection
 import os
+import resource
+import signal
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -46,6 +48,9 @@ MAX_EVENT_BYTES = 64 * 1024 * 1024
 #: Seconds a child that has sent its result is given to exit before it is killed.
 _EXIT_GRACE = 10.0
 _LOG_TEXT = 2000
+#: The memory a law's process may allocate by default, in MiB: the paper's pair needs
+#: under 400 (sympy, the kernel, matplotlib and the simulations included).
+DEFAULT_MAX_MEMORY_MB = 2048
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -60,6 +65,15 @@ class Isolation:
     simplification_deadline
         Seconds the simplification stage of a law may take (sympy; the paper's laws
         take well under one).
+    front_deadline
+        Seconds the analysis of a whole front (its laws and the Arnold tongue) may take:
+        each child's deadline is the smaller of ``law_deadline`` and what is left of it,
+        and the laws not reached are reported as not analysed.
+    max_memory_mb
+        The memory each child may allocate, in MiB (``RLIMIT_DATA``: its heap and
+        anonymous mappings, which is what numpy and sympy allocate; shared libraries
+        are not counted). An allocation beyond it fails in the child, and the law's
+        running stage fails with "memory limit of … MiB exceeded".
     preload
         Modules the forkserver imports once for every child (the command's callables,
         sympy, the kernel); names that fail to import are ignored by multiprocessing.
@@ -67,13 +81,17 @@ class Isolation:
 
     law_deadline: float = 600.0
     simplification_deadline: float = 60.0
+    front_deadline: float = 7200.0
+    max_memory_mb: int = DEFAULT_MAX_MEMORY_MB
     preload: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        for name in ("law_deadline", "simplification_deadline"):
+        for name in ("law_deadline", "simplification_deadline", "front_deadline"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a finite number of seconds > 0, got {value!r}")
+        if isinstance(self.max_memory_mb, bool) or not isinstance(self.max_memory_mb, int) or self.max_memory_mb < 1:
+            raise ValueError(f"max_memory_mb must be an integer >= 1, got {self.max_memory_mb!r}")
 
     @property
     def stage_deadlines(self) -> dict[Stage, float]:
@@ -240,16 +258,34 @@ class _PipeHandler(logging.Handler):
             pass
 
 
-def _child(connection, task: Task, level: int) -> None:
-    """The child process: run ``task``, send its result or its error, exit."""
+def memory_limit_text(megabytes: int) -> str:
+    """The failure of a stage that needed more than the child's memory limit."""
+    return f"memory limit of {megabytes} MiB exceeded (--max-memory); the analysis process was stopped"
+
+
+def _limit_memory(megabytes: int) -> None:
+    """Cap what this process may allocate (``RLIMIT_DATA``; never above a hard limit already set)."""
+    _, hard = resource.getrlimit(resource.RLIMIT_DATA)
+    wanted = megabytes * 2**20
+    if hard != resource.RLIM_INFINITY:
+        wanted = min(wanted, hard)
+    resource.setrlimit(resource.RLIMIT_DATA, (wanted, hard))
+
+
+def _child(connection, task: Task, level: int, max_memory_mb: int | None = None) -> None:
+    """The child process: run ``task`` within ``max_memory_mb``, send its result or its error, exit."""
     _die_with_parent()
     channel = _PipeChannel(connection)
     root = logging.getLogger()
     root.handlers[:] = [_PipeHandler(channel)]
     root.setLevel(level)
+    if max_memory_mb is not None:
+        _limit_memory(max_memory_mb)
     try:
         value = task(channel)
         channel.send("result", value=value)
+    except MemoryError:  # what failed to allocate is freed: the message fits
+        channel.send("error", text=memory_limit_text(max_memory_mb) if max_memory_mb is not None else "MemoryError")
     except Exception as error:  # the parent records it as the failure of the running stage
         channel.send("error", text=f"{type(error).__name__}: {error}"[:_LOG_TEXT])
     finally:
@@ -320,6 +356,7 @@ def run_isolated(
     *,
     deadline: float,
     stage_deadlines: Mapping[Stage, float] | None = None,
+    max_memory_mb: int | None = None,
     progress: Progress | None = None,
 ) -> Outcome:
     """Run ``task`` in a child process, killed at ``deadline`` seconds (or a stage's own deadline).
@@ -332,6 +369,8 @@ def run_isolated(
         Seconds from the child's start to its result.
     stage_deadlines
         Seconds a single stage may run, by stage (the simplification's), within ``deadline``.
+    max_memory_mb
+        The child's memory limit (see :attr:`Isolation.max_memory_mb`); None: none.
     progress
         Receives the child's progress lines, shown through
         :func:`~crystalbox.terminal.printable`; its log records are logged here the same way.
@@ -346,7 +385,8 @@ def run_isolated(
     stage_deadlines = dict(stage_deadlines or {})
     context = _context()
     receiving, sending = context.Pipe(duplex=False)
-    process = context.Process(target=_child, args=(sending, task, logging.getLogger().getEffectiveLevel()),
+    process = context.Process(target=_child,
+                              args=(sending, task, logging.getLogger().getEffectiveLevel(), max_memory_mb),
                               name="crystalbox-analysis", daemon=True)
     began = time.perf_counter()
     watch = _Watch(started=time.monotonic())
@@ -358,7 +398,7 @@ def run_isolated(
         raise
     try:
         sending.close()  # ours: the child holds its own end, and EOF tells us it is gone
-        failure = _follow(process, receiving, watch, deadline, stage_deadlines, say)
+        failure = _follow(process, receiving, watch, deadline, stage_deadlines, say, max_memory_mb)
     finally:
         receiving.close()
         if process.is_alive():
@@ -372,7 +412,7 @@ def run_isolated(
 
 
 def _follow(process, receiving, watch: _Watch, deadline: float, stage_deadlines: Mapping[Stage, float],
-            say: Progress) -> str:
+            say: Progress, max_memory_mb: int | None = None) -> str:
     """Read the child's events until its result, its end or a deadline; the failure's text ("" if none)."""
     while True:
         now = time.monotonic()
@@ -395,6 +435,11 @@ def _follow(process, receiving, watch: _Watch, deadline: float, stage_deadlines:
             if watch.error:
                 return watch.error
             code = process.exitcode
+            if max_memory_mb is not None and code in (-signal.SIGSEGV, -signal.SIGABRT, -signal.SIGKILL):
+                # Compiled code that cannot allocate aborts or faults instead of raising; the
+                # kernel's OOM killer sends SIGKILL.
+                return (f"the analysis process ended with exit status {code} before its result "
+                        f"(probably: {memory_limit_text(max_memory_mb)})")
             return f"the analysis process ended with exit status {code} before its result"
         except OSError as error:  # an event beyond MAX_EVENT_BYTES
             process.kill()
@@ -412,4 +457,5 @@ def _follow(process, receiving, watch: _Watch, deadline: float, stage_deadlines:
             return watch.error
 
 
-__all__ = ["Channel", "Isolation", "Outcome", "Task", "run_here", "run_isolated", "start_forkserver"]
+__all__ = ["DEFAULT_MAX_MEMORY_MB", "Channel", "Isolation", "Outcome", "Task", "memory_limit_text", "run_here",
+           "run_isolated", "start_forkserver"]

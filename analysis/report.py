@@ -329,7 +329,7 @@ def law_section(study: LawStudy, directory: str | Path) -> ReportSection:
 
 
 def refused_section(index: int, reason: str) -> ReportSection:
-    """The section of a law the analysis did not take (beyond the service's tree limits): why."""
+    """The section of a law the analysis did not take (beyond the service's limits, or its deadline): why."""
     reason = printable(reason).replace("|", "\\|")
     return ReportSection(lines=(f"## Law {index}: not analysed", "", f"{reason}", ""),
                          summary=(str(index), "(not analysed)", "—", "—"))
@@ -475,7 +475,7 @@ def refused_record(index: int, tree: Mapping[str, Any], reason: str, *, run_id: 
 
     No infix: a tree beyond the limits may be too deep to print.
     """
-    stage = {"stage": str(Stage.ADMISSION), "title": "the service's tree limits", "status": str(StageStatus.FAILED),
+    stage = {"stage": str(Stage.ADMISSION), "title": "the service's limits", "status": str(StageStatus.FAILED),
              "message": reason, "seconds": 0.0}
     wire = {"tokens": list(tree["tokens"]), "constants": dict(tree["constants"])}
     return {"run_id": run_id, "front_index": index, "source": source, "status": str(StageStatus.FAILED),

@@ -15,13 +15,21 @@ The service trusts no publisher:
   shown in the report and recorded, never used as a path;
 * every law is checked against the service's own tree limits
   (:attr:`ServiceSettings.tree_limits`) before anything else, and a law beyond them is
-  reported, not analysed; a problem beyond what a worker would simulate
-  (:class:`~crystalbox.io.limits.WorkerLimits`) is refused;
-* each law is studied in a child process under a deadline (:mod:`analysis.isolation`),
-  and so is the Arnold tongue: sympy cannot be stopped otherwise;
+  reported, not analysed; so are the laws beyond the first :attr:`ServiceSettings.max_laws`
+  and beyond :attr:`ServiceSettings.max_front_nodes` nodes in all, and a law whose
+  constant is named like a parameter of the analysis (``c``, ``c1``, ``delta_omega``);
+* a problem beyond what a worker would simulate (:class:`~crystalbox.io.limits.WorkerLimits`)
+  or whose analysis would need more memory than a law's process may allocate
+  (:func:`analysis_bytes`) is refused;
+* each law is studied in a child process under a deadline and a memory limit
+  (:mod:`analysis.isolation`), and so is the Arnold tongue: sympy cannot be stopped
+  otherwise; the whole front has a deadline too (``--front-deadline``): the laws it does
+  not reach are reported as not analysed;
 * it answers (a :class:`~crystalbox.io.protocol.FrontReceipt`) only the fronts it takes
   (:class:`FrontIntake`): ``--once`` takes one and refuses the others, ``--run-id`` only
-  the front of that run, and a full queue refuses more;
+  the front of that run; fronts wait in publication order, at most one per run id and
+  :data:`MAX_QUEUED_FRONTS` in all, and no more than ``--max-fronts`` are kept under
+  ``--out``;
 * text from the publication reaches a terminal or the report only through
   :func:`crystalbox.terminal.printable`.
 
@@ -37,6 +45,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import logging
+import math
 import os
 import queue
 import re
@@ -57,13 +66,14 @@ from crystalbox.evaluator import Evaluator
 from crystalbox.expression import TreeLimits
 from crystalbox.io.bus import Bus, Declaration
 from crystalbox.io.keys import check_worker_id, front_key
-from crystalbox.io.limits import LimitExceeded, WorkerLimits
+from crystalbox.io.limits import LimitExceeded, WorkerLimits, evaluation_bytes
 from crystalbox.io.protocol import FrontPublication, FrontReceipt
 from crystalbox.io.runlog import RunLogError
 from crystalbox.problem import ConstantFit
 from crystalbox.records import RecordError, json_data
 from crystalbox.terminal import printable
 
+from .averaging import reserved_constant_names
 from .isolation import Channel, Isolation, Outcome, run_here, run_isolated
 from .log import CHANNELS, TOPIC, AnalysisLogWriter
 from .report import (
@@ -91,6 +101,25 @@ SERVICE_TREE_LIMITS = TreeLimits(max_nodes=256, max_height=24)
 #: Fronts the service holds for analysis at once; more are refused (no receipt).
 MAX_QUEUED_FRONTS = 8
 
+#: Laws of a front the service analyses by default (in front order); the others are
+#: reported as not analysed. A run's front has a few dozen laws at most (the paper's: 7).
+DEFAULT_MAX_LAWS = 32
+
+#: Nodes of all the analysed laws of a front together, by default: 32 laws of 64 nodes
+#: (the paper's laws have under 20). A law that would go beyond is reported, not analysed.
+DEFAULT_MAX_FRONT_NODES = 2048
+
+#: Front directories the service keeps under its --out by default; beyond, fronts are refused.
+DEFAULT_MAX_FRONTS = 100
+
+#: Bytes a law's analysis process holds before any simulation: Python, sympy, numba's
+#: kernel, matplotlib (measured: ~300 MiB of data), with a margin.
+_ANALYSIS_BASE_BYTES = 512 * 2**20
+#: Bytes per sample and oscillator of the analysis' largest simulations (the Kuramoto
+#: traces: the whole state, its Hilbert transform and the phases, and their copies):
+#: measured 72 for N = 512, 200 000 samples (7.4 GB); with a margin.
+_ANALYSIS_BYTES_PER_SAMPLE = 96
+
 #: Opens the evaluator of a law's simulations where the law is studied (in the child).
 EvaluatorFactory = Callable[[], AbstractContextManager[Evaluator]]
 
@@ -106,7 +135,11 @@ class ServiceSettings:
     tongue_detunings, tongue_couplings
         Points of the uncontrolled Arnold tongue grid (two-oscillator problems); 0 skips it.
     max_laws
-        Analyse at most this many laws of a front (in front order); 0 for all.
+        Analyse at most this many laws of a front (in front order); 0 for all (the
+        operator's own log). The others are reported as not analysed.
+    max_front_nodes
+        The nodes of all the analysed laws of a front together; a law that would go
+        beyond is reported, not analysed; 0 for no bound.
     tree_limits
         The service's own bounds on a received law's tree (nodes, height); a law beyond
         them is reported and not analysed, whatever limits its publisher's problem declares.
@@ -119,13 +152,14 @@ class ServiceSettings:
     study: StudySettings = StudySettings()
     tongue_detunings: int = 17
     tongue_couplings: int = 9
-    max_laws: int = 0
+    max_laws: int = DEFAULT_MAX_LAWS
+    max_front_nodes: int = DEFAULT_MAX_FRONT_NODES
     tree_limits: TreeLimits = SERVICE_TREE_LIMITS
     isolation: Isolation | None = Isolation()
 
     def __post_init__(self) -> None:
-        if self.tongue_detunings < 0 or self.tongue_couplings < 0 or self.max_laws < 0:
-            raise ValueError("tongue grid sizes and max_laws must be >= 0")
+        if min(self.tongue_detunings, self.tongue_couplings, self.max_laws, self.max_front_nodes) < 0:
+            raise ValueError("tongue grid sizes, max_laws and max_front_nodes must be >= 0")
         if self.tree_limits.max_nodes < 1 or self.tree_limits.max_height < 0:
             raise ValueError("tree_limits: max_nodes must be >= 1 and max_height >= 0")
 
@@ -159,13 +193,18 @@ class AdmittedLaw:
 
 
 def admit_laws(publication: FrontPublication, settings: ServiceSettings) -> tuple[AdmittedLaw, ...]:
-    """The front's laws (the first ``max_laws``), each checked against the service's tree limits.
+    """The front's first ``max_laws`` laws, each checked against the service's limits.
 
-    The check (token count, height, the tree against the problem's primitives) is linear
-    in the tree and comes before anything else is done with a law.
+    A law is refused (reported, not analysed) when it is beyond the tree limits (token
+    count, height, the tree against the problem's primitives: a check linear in the
+    tree, before anything else is done with it), has a
+    constant named like a parameter of the analysis, or would take the front's analysed
+    laws beyond ``max_front_nodes`` nodes in all.
     """
-    members = publication.laws[: settings.max_laws] if settings.max_laws else publication.laws
     limits = settings.tree_limits
+    reserved = reserved_constant_names(publication.problem.network.size)
+    members = publication.laws[: settings.max_laws] if settings.max_laws else publication.laws
+    nodes = 0
     admitted = []
     for index, member in enumerate(members):
         try:
@@ -174,9 +213,33 @@ def admit_laws(publication: FrontPublication, settings: ServiceSettings) -> tupl
             reason = (f"law {index} refused by this service's tree limits (at most {limits.max_nodes} nodes, "
                       f"height {limits.max_height}; --max-nodes, --max-height): {printable(error, max_chars=300)}")
             admitted.append(AdmittedLaw(index=index, law=None, tree=member.tree, refusal=reason))
+            continue
+        clash = sorted(name for name, _ in law.constants if name in reserved)
+        if clash:
+            reason = (f"law {index} not analysed: its constant(s) {', '.join(clash)} are named like parameters of "
+                      "the analysis (c, c1, c2, delta_omega and the model's)")
+        elif settings.max_front_nodes and nodes + law.length > settings.max_front_nodes:
+            reason = (f"law {index} not analysed: its {law.length} nodes would take the front's analysed laws beyond "
+                      f"{settings.max_front_nodes} nodes in all (--max-front-nodes)")
         else:
+            nodes += law.length
             admitted.append(AdmittedLaw(index=index, law=law, tree=member.tree))
+            continue
+        admitted.append(AdmittedLaw(index=index, law=None, tree=member.tree, refusal=reason))
     return tuple(admitted)
+
+
+def analysis_bytes(problem: Problem) -> int:
+    """An estimate of the bytes a law's analysis process allocates at its peak for ``problem``.
+
+    The process itself (:data:`_ANALYSIS_BASE_BYTES`), one evaluation's arrays
+    (:func:`~crystalbox.io.limits.evaluation_bytes`: the critical-value checks, the
+    tongue) and the Kuramoto traces' simulations (:data:`_ANALYSIS_BYTES_PER_SAMPLE` per
+    sample and oscillator). A problem estimated beyond the service's memory limit is
+    refused before any of it is allocated.
+    """
+    samples = problem.simulation.n_samples * problem.network.size
+    return _ANALYSIS_BASE_BYTES + evaluation_bytes(problem) + samples * _ANALYSIS_BYTES_PER_SAMPLE
 
 
 # --------------------------------------------------------------------- directories
@@ -312,12 +375,27 @@ class TongueTask:
         return {"section": tongue_section(tongue, self.directory).to_json()}
 
 
-def _run(task, settings: ServiceSettings, say: Progress) -> Outcome:
+def _run(task, settings: ServiceSettings, say: Progress, left: float) -> Outcome:
+    """Run ``task`` as the settings isolate it; ``left``: seconds of the front's deadline still left."""
     isolation = settings.isolation
     if isolation is None:
         return run_here(task, progress=say)
-    return run_isolated(task, deadline=isolation.law_deadline, stage_deadlines=isolation.stage_deadlines,
-                        progress=say)
+    return run_isolated(task, deadline=min(isolation.law_deadline, left), stage_deadlines=isolation.stage_deadlines,
+                        max_memory_mb=isolation.max_memory_mb, progress=say)
+
+
+@dataclass(frozen=True, slots=True)
+class _FrontClock:
+    """What is left of a front's deadline (``--front-deadline``); none without isolation."""
+
+    ends: float
+
+    @classmethod
+    def start(cls, isolation: Isolation | None) -> _FrontClock:
+        return cls(math.inf if isolation is None else time.monotonic() + isolation.front_deadline)
+
+    def left(self) -> float:
+        return self.ends - time.monotonic()
 
 
 def _checked_section(value: object, staging: Path) -> ReportSection:
@@ -384,6 +462,7 @@ def analyze_publication(
         If the report or the log cannot be written.
     """
     started = time.perf_counter()
+    clock = _FrontClock.start(settings.isolation)
     directory = _report_directory(Path(directory))
     log_path = Path(log_path)
     # The laws carry their fitted constants: simulate them as given, never refit.
@@ -398,6 +477,10 @@ def analyze_publication(
         sections: list[ReportSection] = []
         records: list[Mapping[str, Any]] = []
         for item in admitted:
+            if item.law is not None and clock.left() <= 0:
+                item = replace(item, law=None, refusal=(
+                    f"law {item.index} not analysed: the front's deadline of {settings.isolation.front_deadline:g} s "
+                    "(--front-deadline) was reached before it"))
             if item.law is None:
                 say(f"[{item.index + 1}/{len(admitted)}] {item.refusal}")
                 logger.warning("%s", item.refusal)
@@ -409,18 +492,20 @@ def analyze_publication(
             task = LawTask(problem=problem, law=item.law, index=item.index, settings=settings.study,
                            evaluator=evaluator, trajectory=trajectory, directory=str(staging), run_id=run_id,
                            source=source, report=str(report_path))
-            section, record = _law_outcome(_run(task, settings, say), problem, item, staging, run_id=run_id,
-                                           source=source, report=report_path, say=say)
+            outcome = _run(task, settings, say, clock.left())
+            section, record = _law_outcome(outcome, problem, item, staging, run_id=run_id, source=source,
+                                           report=report_path, say=say)
             sections.append(section)
             records.append(record)
-        front = _tongue(problem, settings, evaluator, staging, say)
+        front = _tongue(problem, settings, evaluator, staging, say, clock)
         title = f"Analysis of the final front of run {printable(run_id, max_chars=128)}"
         label = ("" if publication.run_log is None else
                  f" Its publisher named its run log `{printable(publication.run_log, max_chars=300)}` "
                  "(a label: nothing is read or written there).")
         laws = len(publication.laws)
+        considered = "all considered" if len(admitted) == laws else f"the first {len(admitted)} considered"
         about = ReportSection(lines=(f"Published by a {source} ({laws} law{'s' if laws != 1 else ''} on the front, "
-                                     f"the first {len(admitted)} considered).{label}", ""))
+                                     f"{considered}).{label}", ""))
         staged = assemble_report(staging, problem, sections, title=title, front=(about, *front))
         _move_into(staging, directory, [path.name for path in staged.figures] + [staged.path.name])
     finally:
@@ -452,15 +537,19 @@ def _law_outcome(outcome: Outcome, problem: Problem, item: AdmittedLaw, staging:
 
 
 def _tongue(problem: Problem, settings: ServiceSettings, evaluator: EvaluatorFactory | None, staging: Path,
-            say: Progress) -> tuple[ReportSection, ...]:
+            say: Progress, clock: _FrontClock) -> tuple[ReportSection, ...]:
     """The Arnold tongue's section (two-oscillator problems, when asked for and simulations are available)."""
     if evaluator is None or problem.network.size != 2 or not (settings.tongue_detunings and settings.tongue_couplings):
+        return ()
+    if clock.left() <= 0:
+        say("Arnold tongue skipped: the front's deadline (--front-deadline) was reached")
+        logger.warning("Arnold tongue skipped: the front's deadline was reached")
         return ()
     say("Arnold tongue of the uncontrolled system")
     task = TongueTask(problem=problem, evaluator=evaluator, detunings=settings.tongue_detunings,
                       couplings=settings.tongue_couplings, directory=str(staging))
     try:
-        outcome = _run(task, settings, say)
+        outcome = _run(task, settings, say, clock.left())
         if outcome.ok:
             return (_checked_section(outcome.value.get("section"), staging),)
         reason = outcome.failure
@@ -479,20 +568,30 @@ class FrontIntake:
 
     A front is taken (queued, and answered with a receipt) unless: ``run_id`` is set and it
     is another run's; its problem is beyond ``problem_limits`` (the analysis simulates it:
-    oscillators, samples, window, steps, memory, as a worker bounds them); it has no law
-    within the service's tree limits; ``once`` is set and a front was taken already; or
-    ``capacity`` fronts are waiting. A front not taken is refused with
-    :class:`FrontRefused`, and gets no receipt.
+    oscillators, samples, window, steps, memory, as a worker bounds them); its analysis
+    would need more than the law processes' memory limit (:func:`analysis_bytes` against
+    :attr:`~analysis.isolation.Isolation.max_memory_mb`); it has no law within the
+    service's limits; ``once`` is set and a front was taken already; a front of the same
+    run id is waiting already (one waiting front per run, so that a publisher repeating
+    itself does not fill the queue); ``capacity`` fronts are waiting; or ``max_fronts``
+    front directories are kept under ``out`` already. Fronts are analysed in the order
+    taken. A front not taken is refused with :class:`FrontRefused`, and gets no receipt.
     """
 
     def __init__(self, settings: ServiceSettings, *, once: bool = False, run_id: str | None = None,
-                 capacity: int = MAX_QUEUED_FRONTS, problem_limits: WorkerLimits = WorkerLimits()) -> None:
+                 capacity: int = MAX_QUEUED_FRONTS, problem_limits: WorkerLimits = WorkerLimits(),
+                 out: Path | None = None, max_fronts: int = DEFAULT_MAX_FRONTS) -> None:
+        if max_fronts < 1:
+            raise ValueError(f"max_fronts must be >= 1, got {max_fronts!r}")
         self._settings = settings
         self._problem_limits = problem_limits
         self._once = once
         self._run_id = run_id
+        self._out = out
+        self._max_fronts = max_fronts
         self._queue: queue.Queue[FrontPublication] = queue.Queue(maxsize=capacity)
         self._lock = threading.Lock()
+        self._waiting: set[str] = set()
         self._taken = 0
 
     def offer(self, publication: FrontPublication) -> int:
@@ -504,6 +603,12 @@ class FrontIntake:
         except LimitExceeded as error:
             raise FrontRefused(f"its problem is beyond what this service simulates: {error.field} = "
                                f"{error.value} > {error.limit}") from None
+        isolation = self._settings.isolation
+        if isolation is not None:
+            needed = math.ceil(analysis_bytes(publication.problem) / 2**20)
+            if needed > isolation.max_memory_mb:
+                raise FrontRefused(f"its analysis needs about {needed} MiB, more than the {isolation.max_memory_mb} "
+                                   "MiB a law's process may allocate here (--max-memory)")
         admitted = admit_laws(publication, self._settings)
         taken = sum(1 for item in admitted if item.law is not None)
         if not taken:
@@ -512,19 +617,39 @@ class FrontIntake:
         with self._lock:
             if self._once and self._taken:
                 raise FrontRefused("this service (--once) has taken its front already")
+            if publication.run_id in self._waiting:
+                raise FrontRefused("a front of this run is waiting for analysis already")
+            kept = self._kept()
+            if kept + self._queue.qsize() >= self._max_fronts:
+                raise FrontRefused(f"{self._out} keeps {kept} analysed fronts and {self._queue.qsize()} are waiting: "
+                                   f"at most {self._max_fronts} (--max-fronts; remove old ones to make room)")
             try:
                 self._queue.put_nowait(publication)
             except queue.Full:
                 raise FrontRefused(f"{self._queue.maxsize} fronts are waiting for analysis already") from None
+            self._waiting.add(publication.run_id)
             self._taken += 1
         return taken
+
+    def _kept(self) -> int:
+        """Front directories under ``out`` (0 without one)."""
+        if self._out is None:
+            return 0
+        try:
+            with os.scandir(self._out) as entries:
+                return sum(1 for entry in entries if entry.is_dir(follow_symlinks=False))
+        except OSError:
+            return 0
 
     def next(self, timeout: float) -> FrontPublication | None:
         """The next front taken, or None after ``timeout`` seconds."""
         try:
-            return self._queue.get(timeout=timeout)
+            publication = self._queue.get(timeout=timeout)
         except queue.Empty:
             return None
+        with self._lock:
+            self._waiting.discard(publication.run_id)
+        return publication
 
 
 def serve_fronts(bus: Bus, on_front: Callable[[FrontPublication], int | None], *, receiver: str,
@@ -591,6 +716,8 @@ def serve(
     settings: ServiceSettings = ServiceSettings(),
     once: bool = False,
     run_id: str | None = None,
+    out: Path | None = None,
+    max_fronts: int = DEFAULT_MAX_FRONTS,
     stop: threading.Event | None = None,
 ) -> int:
     """Receive fronts on the bus and ``handle`` each, one at a time, on this thread.
@@ -598,10 +725,11 @@ def serve(
     The bus callback only checks and queues the publication (:class:`FrontIntake`; it runs
     on Zenoh's thread); the analysis runs here. With ``once`` the first front taken is
     the only one: the service refuses the others and returns after handling it; with
-    ``run_id`` only that run's front is taken. Returns the number of fronts handled when
-    ``stop`` is set, or after the first one with ``once``.
+    ``run_id`` only that run's front is taken; with ``out`` no more than ``max_fronts``
+    front directories are kept there (:class:`FrontIntake`). Returns the number of fronts
+    handled when ``stop`` is set, or after the first one with ``once``.
     """
-    intake = FrontIntake(settings, once=once, run_id=run_id)
+    intake = FrontIntake(settings, once=once, run_id=run_id, out=out, max_fronts=max_fronts)
     stop = stop or threading.Event()
     handled = 0
     declaration = serve_fronts(bus, intake.offer, receiver=receiver, namespace=namespace)

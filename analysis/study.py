@@ -240,7 +240,7 @@ class Stage(enum.StrEnum):
     KURAMOTO = "kuramoto"
     ORDER_PARAMETER = "order_parameter"
     # The analysis service's steps around a law's study (analysis.service, analysis.isolation):
-    ADMISSION = "admission"  # the law against the service's own tree limits
+    ADMISSION = "admission"  # the law against the service's own limits (tree, nodes per front, names, deadline)
     START = "start"  # the isolated process starting and opening its evaluator
     REPORT = "report"  # the law's figures and report section
 

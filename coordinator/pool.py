@@ -68,6 +68,10 @@ class WorkerPool:
         """Whether the supervisor gave up every local worker (none runs, none will be restarted)."""
         return self.supervisor.exhausted
 
+    def give_up_reason(self) -> str | None:
+        """Why a run must stop waiting for workers (every local one given up), or None to go on waiting."""
+        return str(self._given_up_error()) if self.given_up() else None
+
     def _given_up_error(self) -> RunError:
         return RunError(f"the local workers died and were given up ({'; '.join(self.supervisor.failures())})")
 

@@ -75,6 +75,7 @@ from crystalbox.evaluator import Evaluator
 from crystalbox.expression import ControlLaw
 from crystalbox.io.bus import DEFAULT_ROUTER_ENDPOINT, Bus
 from crystalbox.io.dispatch import DispatchedEvaluator, NoWorkers
+from crystalbox.io.limits import WorkerLimits
 from crystalbox.io.protocol import FrontPublication, FrontReceipt, FrontSource
 from crystalbox.problem import Problem
 
@@ -216,7 +217,7 @@ def _run_in(directory: RunDirectory, config: SearchConfig, settings: RunSettings
     problem = config.search_problem
     # Read before anything is written: the resume log may be out_dir/run.mcap itself.
     resumed = _resume_from(settings.resume, problem, config)
-    run_id = uuid.uuid4().hex
+    run_id = settings.run_id or uuid.uuid4().hex
     # Prepared in the background (a kernel load takes a while), overlapping the search.
     preparing = None
     if settings.log and trajectory is not None:
@@ -395,10 +396,13 @@ def _over_bus(config: SearchConfig, problem: Problem, settings: RunSettings, obs
     logs = settings.out_dir / "logs"
     dispatch = settings.dispatch if settings.worker_wait is None else dataclasses.replace(
         settings.dispatch, worker_wait=settings.worker_wait)
+    # The run's own workers admit its problem whatever its size; remote ones apply their own limits.
+    pool = WorkerPool(0 if settings.no_workers else count, endpoint, logs, limits=WorkerLimits().admitting(problem))
     with (Bus.router(endpoint, insecure=settings.insecure) as bus,
           DispatchedEvaluator(bus, settings=dispatch, on_send=on_send, on_event=observer.worker_event,
-                              endpoint=endpoint) as dispatched,
-          WorkerPool(0 if settings.no_workers else count, endpoint, logs) as pool):
+                              endpoint=endpoint, give_up=pool.give_up_reason,
+                              idle_detail=lambda: _local_workers(pool, endpoint) if pool.processes else "") as dispatched,
+          pool):
         dispatcher = dispatched.dispatcher(problem)
         try:
             if pool.processes:
@@ -409,9 +413,8 @@ def _over_bus(config: SearchConfig, problem: Problem, settings: RunSettings, obs
                                    len(dispatcher.workers()), count, WORKER_START_TIMEOUT)
             outcome = search(problem, config.gp, PoolEvaluator(dispatched, dispatcher, pool), observer=observer,
                              resumed=resumed, workers_alive=lambda: len(dispatcher.workers()))
-        except NoWorkers as error:
-            raise RunError(f"no worker connected for {dispatch.worker_wait:g} s on {endpoint}; "
-                           f"{_local_workers(pool, endpoint)}; {hint()}") from error
+        except NoWorkers as error:  # its message names the endpoint and, through idle_detail, the local workers
+            raise RunError(f"{error}; {hint()}") from error
         except RunError as error:
             raise RunError(f"{error}; {hint()}") from error
         receipts: tuple[FrontReceipt, ...] = ()

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -238,6 +239,9 @@ def logged_search_config(run: Mapping[str, Any], where: str) -> SearchConfig:
     return config
 
 
+_RUN_ID = re.compile(r"[A-Za-z0-9_.-]{1,128}")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunSettings:
     """How one run is carried out (``crystalbox run``'s options), validated as it is built.
@@ -283,6 +287,10 @@ class RunSettings:
         without ``no_workers``), which has no worker to wait for.
     insecure
         Allow a non-loopback ``listen`` endpoint without TLS (refused otherwise).
+    run_id
+        The run's id (1-128 of ``[A-Za-z0-9_.-]``) in its log and its published front;
+        None: a new random one. ``crystalbox run --analyze`` chooses it first, so that its
+        analysis service takes this run's front and no other.
 
     Raises
     ------
@@ -307,6 +315,7 @@ class RunSettings:
     publish: bool = True
     worker_wait: float | None = None
     insecure: bool = False
+    run_id: str | None = None
 
     def __post_init__(self) -> None:
         # Paths as given (str or Path), kept as Path: frozen, so through object.__setattr__.
@@ -329,6 +338,8 @@ class RunSettings:
         if self.worker_wait is not None and self.in_process:
             raise ConfigError("worker_wait (--worker-wait) bounds the wait for workers over the bus; workers=0 "
                               "(--workers 0) evaluates in this process, with no worker to wait for: drop one of them")
+        if self.run_id is not None and (not isinstance(self.run_id, str) or not _RUN_ID.fullmatch(self.run_id)):
+            raise ConfigError(f"run_id must be 1-128 characters from [A-Za-z0-9_.-], got {self.run_id!r:.80}")
         if self.measure is not None and not isinstance(self.measure, FrequencyMeasure):
             known = [m.value for m in FrequencyMeasure]
             if self.measure not in known:

@@ -9,10 +9,14 @@ import functools
 import json
 import logging
 import math
+import os
 import re
+import secrets
 import subprocess
 import sys
+import time
 import traceback
+import weakref
 from pathlib import Path
 
 from .common import (
@@ -20,12 +24,29 @@ from .common import (
     add_law_arguments,
     add_namespace_argument,
     constant_assignment,
+    count_type,
     law_and_problem,
     say,
 )
 
 #: Seconds the analysis waits for the workers to return one problem's simulations.
 ANALYSIS_DISPATCH_TIMEOUT = 300.0
+
+#: The variable through which ``crystalbox run --analyze`` gives its analysis service the
+#: nonce it puts in its receipts' receiver id. The environment, not the command line:
+#: a process's environment is readable by its user only, its command line by everyone
+#: on the host (``ps``), and a nonce read there could be put in a forged receipt.
+RECEIPT_NONCE_ENV = "CRYSTALBOX_ANALYSIS_RECEIPT_NONCE"
+
+#: The front deadline of the analysis service of ``crystalbox run --analyze``, in seconds.
+RUN_FRONT_DEADLINE = 7200.0
+
+#: Seconds the run waits for its analysis service beyond the front deadline: the service's
+#: start-up (sympy, numba, matplotlib on loaded cores) and writing the report.
+_WAIT_GRACE = 600.0
+
+#: The receipt nonce of each analysis service this process started (start_analysis_service).
+_RECEIPT_NONCES: weakref.WeakKeyDictionary[subprocess.Popen, str] = weakref.WeakKeyDictionary()
 
 #: What the analysis service's child processes use, imported once by the forkserver they
 #: are forked from (analysis.isolation), so that each law's process starts at once.
@@ -65,26 +86,13 @@ def _seconds(text: str) -> float:
     return value
 
 
-def _count(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = minimum - 1
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
-        return value
-
-    return parse
-
-
 def _add_tree_limit_arguments(parser) -> None:
     # The defaults are analysis.service.SERVICE_TREE_LIMITS, read when the command runs
     # (parsing imports no service).
-    parser.add_argument("--max-nodes", type=_count(1), metavar="N",
+    parser.add_argument("--max-nodes", type=count_type(1), metavar="N",
                         help="analyse only laws of at most N nodes; larger ones are reported, not analysed, whatever "
                         "limits the publisher declares (default 256)")
-    parser.add_argument("--max-height", type=_count(0), metavar="H",
+    parser.add_argument("--max-height", type=count_type(0), metavar="H",
                         help="the same for the tree's height (default 24)")
 
 
@@ -127,7 +135,8 @@ def add_commands(commands) -> None:
                     "ours (default) or AUTO-07p where installed")
     an.add_argument("--report", metavar="DIR", help="write report.md and figures here "
                     "(default for RUN.mcap: an 'analysis' directory beside it)")
-    an.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of the front")
+    an.add_argument("--laws", type=count_type(0), default=0, metavar="N",
+                    help="analyse only the first N laws of the front (default 0: all)")
     an.add_argument("--quick", action="store_true",
                     help="skip the families, the (c, k) plane, the Floquet shooting and the Arnold tongue")
     an.add_argument("--connect", metavar="ENDPOINT",
@@ -141,10 +150,14 @@ def add_commands(commands) -> None:
         "analysis-service", help="analyse the final fronts published on the bus",
         description="Serve crystalbox/front: every front a run (or `replay --publish`) publishes is analysed "
         "as `crystalbox analyze RUN.mcap` would. The service writes only under --out: each front into "
-        "DIR/<run id>/ (analysis/report.md with figures, and analysis.mcap; -2, -3, ... when taken), with "
-        "--once into DIR itself (DIR/analysis/, DIR/analysis.mcap). A publication's run log path is a label "
-        "only. Each law is analysed in a child process under --law-deadline; laws beyond --max-nodes or "
-        "--max-height are reported, not analysed.",
+        "DIR/<run id>/ (analysis/report.md with figures, and analysis.mcap; if DIR/<run id> exists already, "
+        "into DIR/<run id>-2, then -3, ...), with --once into DIR itself (DIR/analysis/, DIR/analysis.mcap). A "
+        "publication's run log path is a label only. Each law is analysed in a child process under "
+        "--law-deadline and --max-memory, a whole front under --front-deadline; laws beyond --max-nodes, "
+        "--max-height or --max-front-nodes are reported, not analysed. A front whose problem is beyond the "
+        "service's limits (what a worker would simulate with its default limits, or an analysis needing more "
+        "than --max-memory), or that comes when --max-fronts are kept, is refused: its publisher gets no "
+        "receipt, and the service logs why.",
     )
     sv.add_argument("--connect", required=True, metavar="ENDPOINT", help="router endpoint, e.g. tcp/127.0.0.1:7447")
     sv.add_argument("--out", metavar="DIR", default="analysis",
@@ -153,17 +166,33 @@ def add_commands(commands) -> None:
                     help="take one front (other fronts get no receipt), write its analysis into DIR itself, exit")
     sv.add_argument("--run-id", metavar="ID",
                     help="take only the front of run ID (what `crystalbox run --analyze` asks of its service)")
-    sv.add_argument("--quick", action="store_true", help="as for analyze")
-    sv.add_argument("--laws", type=int, default=0, metavar="N", help="analyse only the first N laws of a front")
+    sv.add_argument("--quick", action="store_true",
+                    help="a shorter analysis of each law: skip the families of continuations, the (c, k) plane, the "
+                    "Floquet shooting and the Arnold tongue (as `analyze --quick`)")
+    sv.add_argument("--laws", type=count_type(0), default=0, metavar="N",
+                    help="analyse only the first N laws of a front; the report says how many it has "
+                    "(default 0: the service's cap, 32)")
     sv.add_argument("--law-deadline", type=_seconds, default=600.0, metavar="S",
                     help="seconds the analysis of one law (and the Arnold tongue) may take before its process is "
                     "stopped and the law reported as failed (default 600)")
     sv.add_argument("--simplification-deadline", type=_seconds, default=60.0, metavar="S",
                     help="seconds the symbolic simplification of one law may take (default 60)")
+    sv.add_argument("--front-deadline", type=_seconds, default=7200.0, metavar="S",
+                    help="seconds the analysis of a whole front may take; the laws not reached by then are reported "
+                    "as not analysed (default 7200)")
+    sv.add_argument("--max-memory", type=count_type(64), default=None, metavar="MB",
+                    help="MiB a law's analysis process may allocate; a stage going beyond fails, and a front whose "
+                    "analysis is estimated beyond it is refused (default 2048)")
+    sv.add_argument("--max-front-nodes", type=count_type(1), default=None, metavar="N",
+                    help="nodes of all the analysed laws of a front together; laws beyond are reported, not "
+                    "analysed (default 2048)")
+    sv.add_argument("--max-fronts", type=count_type(1), default=None, metavar="N",
+                    help="front directories kept under --out; further fronts are refused until old ones are "
+                    "removed (default 100)")
     _add_tree_limit_arguments(sv)
     sv.add_argument("--on-workers", action="store_true",
                     help="run the direct simulations on the workers of this router (a standing deployment); "
-                    "default: the compiled kernel in this process")
+                    "default: the compiled kernel in each law's analysis process")
     add_namespace_argument(sv)
     sv.set_defaults(handler=analysis_service_command)
 
@@ -205,19 +234,29 @@ def _trajectory(problem, law):
     return FastEvaluator(problem, flag_quenching=False).trajectory(law)
 
 
-def _service_settings(quick: bool, laws: int, *, engine=None, tree_limits=None, isolation=None):
-    """The analysis' settings; ``isolation`` None studies the laws in this process, without deadlines."""
-    from analysis.service import SERVICE_TREE_LIMITS, ServiceSettings
+def _service_settings(quick: bool, laws: int, *, engine=None, tree_limits=None, isolation=None,
+                      max_front_nodes: int | None = None):
+    """The analysis' settings.
+
+    ``isolation`` None: the operator's own data, studied in this process without
+    deadlines, ``laws`` 0 meaning all and no bound on a front's nodes. Else the service's:
+    ``laws`` 0 means its cap (:data:`~analysis.service.DEFAULT_MAX_LAWS`).
+    """
+    from analysis.service import DEFAULT_MAX_FRONT_NODES, DEFAULT_MAX_LAWS, SERVICE_TREE_LIMITS, ServiceSettings
     from analysis.study import StudySettings
 
     limits = tree_limits or SERVICE_TREE_LIMITS
+    if isolation is None:
+        bounds = {"max_laws": laws, "max_front_nodes": 0}
+    else:
+        bounds = {"max_laws": laws or DEFAULT_MAX_LAWS,
+                  "max_front_nodes": DEFAULT_MAX_FRONT_NODES if max_front_nodes is None else max_front_nodes}
     if not quick:
-        return ServiceSettings(study=StudySettings(engine=engine), max_laws=laws, tree_limits=limits,
-                               isolation=isolation)
+        return ServiceSettings(study=StudySettings(engine=engine), tree_limits=limits, isolation=isolation, **bounds)
     study = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None,
                           engine=engine)
-    return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, max_laws=laws, tree_limits=limits,
-                           isolation=isolation)
+    return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, tree_limits=limits,
+                           isolation=isolation, **bounds)
 
 
 def _tree_limits(args: argparse.Namespace):
@@ -326,8 +365,8 @@ def analysis_service_command(args: argparse.Namespace) -> int:
     from ..io.processes import exit_with_parent
 
     exit_with_parent()  # the service of `crystalbox run --analyze` ends with its run, even a SIGKILLed one
-    from analysis.isolation import Isolation, start_forkserver
-    from analysis.service import REPORT_DIRECTORY, analyze_publication, front_directory
+    from analysis.isolation import DEFAULT_MAX_MEMORY_MB, Isolation, start_forkserver
+    from analysis.service import DEFAULT_MAX_FRONTS, REPORT_DIRECTORY, analyze_publication, front_directory
     from analysis.service import serve as serve_analysis
     from workers.fast import warm_up
     from workers.service import default_worker_id
@@ -339,13 +378,20 @@ def analysis_service_command(args: argparse.Namespace) -> int:
 
     if args.run_id is not None and not re.fullmatch(r"[A-Za-z0-9_.-]{1,128}", args.run_id):
         raise ConfigError(f"--run-id {args.run_id!r:.80}: a run id is 1 to 128 of A-Z a-z 0-9 _ . -")
+    # From the run that started this service (start_analysis_service), and for it alone:
+    # not left in the environment of this process' children.
+    nonce = os.environ.pop(RECEIPT_NONCE_ENV, "")
+    if nonce and not re.fullmatch(r"[0-9a-f]{32}", nonce):
+        raise ConfigError(f"{RECEIPT_NONCE_ENV}: expected 32 hex digits")
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     isolation = Isolation(law_deadline=args.law_deadline, simplification_deadline=args.simplification_deadline,
-                          preload=_CHILD_PRELOAD)
+                          front_deadline=args.front_deadline,
+                          max_memory_mb=args.max_memory or DEFAULT_MAX_MEMORY_MB, preload=_CHILD_PRELOAD)
     start_forkserver(isolation.preload)  # the laws' processes fork from it: it imports their modules once, now
     warm_up()  # compiles the kernel into the cache once, before any law's process needs it
-    settings = _service_settings(args.quick, args.laws, tree_limits=_tree_limits(args), isolation=isolation)
+    settings = _service_settings(args.quick, args.laws, tree_limits=_tree_limits(args), isolation=isolation,
+                                 max_front_nodes=args.max_front_nodes)
     evaluator = functools.partial(_evaluator, args.connect if args.on_workers else None, args.namespace)
     log = logging.getLogger(__name__)
 
@@ -361,9 +407,13 @@ def analysis_service_command(args: argparse.Namespace) -> int:
                       printable("".join(traceback.format_exception(error)), keep_newlines=True, max_chars=20_000))
             say(f"front of run {run_id} not analysed: {printable(error)}")
 
+    receiver = f"analysis-{default_worker_id()}"
+    if nonce:  # a receiver id is one key segment of at most 128 characters
+        receiver = f"{receiver[:128 - len(nonce) - 1]}-{nonce}"
     with Bus.client(args.connect) as bus:
-        serve_analysis(bus, handle, receiver=f"analysis-{default_worker_id()}", namespace=args.namespace,
-                       settings=settings, once=args.once, run_id=args.run_id)
+        serve_analysis(bus, handle, receiver=receiver, namespace=args.namespace, settings=settings, once=args.once,
+                       run_id=args.run_id, out=None if args.once else out,
+                       max_fronts=args.max_fronts or DEFAULT_MAX_FRONTS)
     return 0
 
 
@@ -376,6 +426,17 @@ def validate_command(args: argparse.Namespace) -> int:
     return 0
 
 
+def analysis_service_invocation(listen: str, laws: int, *, out: Path, run_id: str | None, nonce: str
+                                ) -> tuple[list[str], dict[str, str]]:
+    """The ``crystalbox`` arguments and environment of a run's analysis service (:func:`start_analysis_service`)."""
+    endpoint = listen.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+    arguments = ["analysis-service", "--connect", endpoint, "--once", "--laws", str(laws), "--out", str(out),
+                 "--front-deadline", f"{RUN_FRONT_DEADLINE:g}"]
+    if run_id is not None:
+        arguments += ["--run-id", run_id]
+    return arguments, {RECEIPT_NONCE_ENV: nonce}
+
+
 def start_analysis_service(listen: str, laws: int, log: Path, *, out: Path, run_id: str | None = None
                            ) -> subprocess.Popen:
     """The analysis service as a child process, connecting to the run's embedded router.
@@ -385,14 +446,18 @@ def start_analysis_service(listen: str, laws: int, log: Path, *, out: Path, run_
     ``out/analysis.mcap``, where ``crystalbox analyze RUN.mcap`` writes too). Its output
     goes to ``log``, not to the terminal: the search's live display and final table own
     the terminal until the run ends; :func:`finish_analysis` then relays it.
+
+    A random nonce, given to the child in its environment (:data:`RECEIPT_NONCE_ENV`) and
+    nowhere else, ends its receipts' receiver id: :func:`finish_analysis` takes only a
+    receipt carrying it for a sign that this child has the front.
     """
     from ..io.processes import start_crystalbox
 
-    endpoint = listen.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
-    arguments = ["analysis-service", "--connect", endpoint, "--once", "--laws", str(laws), "--out", str(out)]
-    if run_id is not None:
-        arguments += ["--run-id", run_id]
-    return start_crystalbox(arguments, log=log)
+    nonce = secrets.token_hex(16)
+    arguments, environment = analysis_service_invocation(listen, laws, out=out, run_id=run_id, nonce=nonce)
+    service = start_crystalbox(arguments, log=log, environment=environment)
+    _RECEIPT_NONCES[service] = nonce
+    return service
 
 
 #: Seconds between two looks at the analysis service's log while it works.
@@ -419,19 +484,30 @@ def _relay(log: Path, offset: int, *, final: bool = False) -> int:
     return offset + len(complete)
 
 
-def finish_analysis(service: subprocess.Popen, result, laws: int, log: Path) -> None:
-    """Wait for the service to analyse the published front, relaying its log; if nobody took it, analyse here."""
+def finish_analysis(service: subprocess.Popen, result, laws: int, log: Path, *, nonce: str | None = None,
+                    deadline: float = RUN_FRONT_DEADLINE + _WAIT_GRACE) -> None:
+    """Wait for the service to analyse the published front, relaying its log; if it did not take it, analyse here.
+
+    The service has the front only if a receipt's receiver id ends with the nonce given to
+    it (``nonce``; None: the one :func:`start_analysis_service` gave ``service``): a
+    receiver names itself, and any peer on the bus can answer a publication. A receipt
+    goes back to its publisher alone, so no other peer learns the nonce before the run
+    has its receipts. The wait ends after ``deadline`` seconds: the service is stopped and
+    the run's log analysed here, as when no receipt came.
+    """
     from ..errors import CrystalboxError
     from ..io.processes import stop_processes
 
-    # Receiver names end in <host>-<pid>-<random>: only our own child's receipt means it has the front.
-    if any(f"-{service.pid}-" in receipt.receiver for receipt in result.receipts):
+    nonce = nonce if nonce is not None else _RECEIPT_NONCES.get(service)
+    if nonce and any(receipt.receiver.endswith(f"-{nonce}") for receipt in result.receipts):
         say(f"the analysis service is analysing the front ({len(result.front)} laws; its log: {log})")
+        ends = time.monotonic() + deadline
         offset = 0
+        status = None
         try:
-            while True:
+            while time.monotonic() < ends:
                 try:
-                    status = service.wait(timeout=_RELAY_PERIOD)
+                    status = service.wait(timeout=max(0.0, min(_RELAY_PERIOD, ends - time.monotonic())))
                 except subprocess.TimeoutExpired:
                     status = None
                 offset = _relay(log, offset, final=status is not None)
@@ -440,6 +516,12 @@ def finish_analysis(service: subprocess.Popen, result, laws: int, log: Path) -> 
         except KeyboardInterrupt:
             stop_processes([service], 10.0)
             raise
+        if status is None:
+            stop_processes([service], 10.0)
+            _relay(log, offset, final=True)
+            say(f"the analysis service did not finish in {deadline:g} s (its log: {log}): analysing the run log here")
+            analyze_run_log(result.run_log, laws=laws)
+            return
         if status != 0:
             raise CrystalboxError(f"the analysis service ended with exit status {status} (its log: {log})")
         return

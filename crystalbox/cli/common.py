@@ -110,3 +110,17 @@ def law_and_problem(args: argparse.Namespace):
 def say(message: str) -> None:
     """A time-stamped progress line on stderr."""
     print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+def count_type(minimum: int):
+    """An argparse type: an integer >= ``minimum``, else a usage error (exit 2) before anything runs."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = minimum - 1
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse

@@ -7,11 +7,12 @@ import json
 import logging
 import sys
 import time
+import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
-from .common import add_measure_argument, add_namespace_argument, say
+from .common import add_measure_argument, add_namespace_argument, count_type, say
 
 if TYPE_CHECKING:
     from coordinator import RunSettings, SearchConfig
@@ -52,7 +53,7 @@ def add_commands(commands) -> None:
     rn.add_argument("--analyze", action="store_true",
                     help="start the analysis service: when the run ends it analyses the final front and writes "
                     "report.md with figures into DIR/analysis")
-    rn.add_argument("--analysis-laws", type=int, default=0, metavar="N",
+    rn.add_argument("--analysis-laws", type=count_type(0), default=0, metavar="N",
                     help="with --analyze: only the first N laws of the front")
     rn.set_defaults(handler=run_command)
 
@@ -243,7 +244,8 @@ def run_command(args: argparse.Namespace) -> int:
     settings = RunSettings(out_dir=out, workers=args.workers, population=args.population,
                            generations=args.generations, seed=args.seed, measure=args.measure, listen=args.listen,
                            no_workers=args.no_workers, resume=args.resume, config_toml=config_toml,
-                           worker_wait=args.worker_wait, insecure=args.insecure)
+                           worker_wait=args.worker_wait, insecure=args.insecure,
+                           run_id=uuid.uuid4().hex if args.analyze else None)
     if args.analyze and settings.in_process:
         raise ConfigError("--analyze receives the front over the bus; it needs workers (not --workers 0)")
     with RunDirectory(settings.out_dir) as directory:
@@ -278,7 +280,8 @@ def _run_held(args: argparse.Namespace, config: SearchConfig, settings: RunSetti
     service = None
     service_log = Path(out) / "logs" / "analysis-service.log"
     if args.analyze:
-        service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws, service_log)
+        service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws, service_log,
+                                         out=Path(out), run_id=settings.run_id)
     searched = settings.applied(config)
     display = ProgressDisplay(searched.gp.generations, [kind.value for kind in searched.problem.objectives.costs],
                               over_bus=not settings.in_process)

@@ -89,7 +89,8 @@ def start_crystalbox(arguments: Sequence[str], *, log: str | Path | None = None,
     Returns
     -------
     subprocess.Popen
-        The child; stdin is ``/dev/null``. Stop it with :func:`stop_processes`. A child
+        The child, in a process group of its own (a terminal's Ctrl-C is this process's
+        to pass on); stdin is ``/dev/null``. Stop it with :func:`stop_processes`. A child
         that calls :func:`exit_with_parent` stops when this process dies.
 
     Raises
@@ -100,14 +101,16 @@ def start_crystalbox(arguments: Sequence[str], *, log: str | Path | None = None,
     command = [*crystalbox_command(), *arguments]
     lifeline = _lifeline_read_end()
     env = {**os.environ, **(environment or {}), LIFELINE_ENV: str(lifeline)}
+    # Its own process group: a Ctrl-C at the terminal reaches this process alone, which
+    # then stops its children in order (its supervisor knows those deaths are the stop's).
     if log is None:
-        return subprocess.Popen(command, stdin=subprocess.DEVNULL, env=env, pass_fds=(lifeline,))
+        return subprocess.Popen(command, stdin=subprocess.DEVNULL, env=env, pass_fds=(lifeline,), process_group=0)
     path = Path(log)
     path.parent.mkdir(parents=True, exist_ok=True)
     # The child holds its own copy of the descriptor: ours is closed as soon as it has started.
     with open(path, "ab" if append else "wb") as output:
         return subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=output, stderr=subprocess.STDOUT, env=env,
-                                pass_fds=(lifeline,))
+                                pass_fds=(lifeline,), process_group=0)
 
 
 def exit_with_parent(grace: float = ORPHAN_GRACE) -> bool:

@@ -4,6 +4,7 @@ and which published fronts it takes (receipts only for those; ``--once``, ``--ru
 
 from __future__ import annotations
 
+import os
 import queue
 import shutil
 import subprocess
@@ -188,9 +189,15 @@ def test_the_intake_takes_one_front_with_once_and_only_the_named_run_with_run_id
 
 
 @pytest.mark.slow
-def test_a_service_once_for_a_run_refuses_a_stray_front_and_analyses_its_own(short_problem, tmp_path, log_event):
-    """What ``run --analyze`` starts (``--once --run-id ID --out RUN_DIR``), on a real router: a stray front
-    published first gets no receipt and the run's front is analysed into RUN_DIR; a second front is refused."""
+def test_a_service_once_for_a_run_refuses_a_stray_front_and_analyses_its_own(short_problem, tmp_path, log_event,
+                                                                              monkeypatch):
+    """What ``run --analyze`` starts (``--once --run-id ID --out RUN_DIR``, the receipt nonce in its
+    environment), on a real router: a stray front published first gets no receipt and the run's front is
+    analysed into RUN_DIR, its receipt carrying the nonce; a second front is refused."""
+    from crystalbox.cli.analysis import RECEIPT_NONCE_ENV
+
+    nonce = uuid.uuid4().hex
+    monkeypatch.setenv(RECEIPT_NONCE_ENV, nonce)
     endpoint = free_tcp_endpoint()
     mine, stray = uuid.uuid4().hex, uuid.uuid4().hex
     out = tmp_path / "run"
@@ -207,7 +214,8 @@ def test_a_service_once_for_a_run_refuses_a_stray_front_and_analyses_its_own(sho
         assert "only the front of run" in refusal.messages[0]
         with log_event("analysis.service", f"refused the front of run {mine}") as second:
             (receipt,) = publish_front(publisher, _front(short_problem, mine), timeout=5.0)
-            assert receipt.run_id == mine and receipt.laws == 1
+            assert receipt.run_id == mine and receipt.laws == 1 and receipt.receiver.endswith(f"-{nonce}")
+            assert RECEIPT_NONCE_ENV not in os.environ  # taken by the service, not passed on to its children
             assert publish_front(publisher, _front(short_problem, mine), timeout=5.0) == ()
             assert second.event.wait(READY_TIMEOUT) and "has taken its front already" in second.messages[0]
         service.join(ANALYSIS_TIMEOUT)

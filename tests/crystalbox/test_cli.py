@@ -248,11 +248,11 @@ def test_the_analysis_service_speaks_only_after_the_search_table(tmp_path, capsy
              "for i in range(5):\n    print(f'[00:00:0{i}] stage {i}', file=sys.stderr, flush=True); time.sleep(0.3)\n"
              "print('[00:00:09] report written', end='', file=sys.stderr, flush=True)"],
             stdout=output, stderr=subprocess.STDOUT)
-    result = SimpleNamespace(receipts=[SimpleNamespace(receiver=f"analysis-host-{child.pid}-beef")], front=[1, 2],
+    result = SimpleNamespace(receipts=[SimpleNamespace(receiver=f"analysis-host-{child.pid}-{'b' * 32}")], front=[1, 2],
                              run_log=tmp_path / "run.mcap")
     print("the search's table")
     assert capsys.readouterr().err == ""  # nothing of the service before it is relayed
-    finish_analysis(child, result, 0, log)
+    finish_analysis(child, result, 0, log, nonce="b" * 32)
     relayed = capsys.readouterr().err.splitlines()
     # Every line, in order, the last one (no newline: the service was cut short) too.
     assert relayed[1:] == [f"[00:00:0{i}] stage {i}" for i in range(5)] + ["[00:00:09] report written"]

@@ -1,7 +1,9 @@
 """No orphans: the children of a SIGKILLed ``crystalbox run`` exit within 5 s.
 
-A real ``crystalbox run --analyze`` process with two local workers is SIGKILLed once both
-serve and its analysis service waits for fronts (the service's forkserver included).
+A real ``crystalbox run --analyze`` process with two local workers and its analysis
+service is SIGKILLed once both workers serve (the desync preset: no target, so the run is
+still searching). The service was started first; whether or not it is still starting, its
+lifeline is closed by the kill and it stops too.
 Its children are found through ``/proc`` by a marker in their environment (inherited from
 the run, so that the search finds this test's processes and nothing else, whoever their
 parent is after the kill); none may be left 5 s later.
@@ -48,17 +50,15 @@ def test_the_workers_and_analysis_service_of_a_sigkilled_run_exit_within_5_s(tmp
     marker = uuid.uuid4().hex
     out = tmp_path / "run"
     coordinator = start_crystalbox(
-        ["run", str(ROOT / "examples" / "sync.toml"), "--population", "8", "--generations", "200", "--workers", "2",
+        ["run", str(ROOT / "examples" / "desync.toml"), "--population", "8", "--generations", "200", "--workers", "2",
          "--out", str(out), "--listen", free_tcp_endpoint(), "--analyze"],
         log=tmp_path / "run.log", environment={MARKER: marker})
     try:
         deadline = time.monotonic() + WORKER_START_TIMEOUT
         logs = [out / "logs" / f"worker-{i}.log" for i in range(2)]
-        service_log = out / "logs" / "analysis-service.log"
 
         def up() -> bool:
-            return (all(log.is_file() and " serving " in log.read_text(errors="replace") for log in logs)
-                    and service_log.is_file() and "waiting for fronts" in service_log.read_text(errors="replace"))
+            return all(log.is_file() and " serving " in log.read_text(errors="replace") for log in logs)
 
         while not up():
             assert coordinator.poll() is None, (tmp_path / "run.log").read_text()

@@ -72,7 +72,7 @@ def test_all_workers_killed_the_run_fails_after_worker_wait_and_its_log_resumes(
         stop_processes([worker], 10.0)
     message = str(caught.value)
     assert "\n" not in message
-    assert message.startswith(f"no worker connected for {WORKER_WAIT:g} s on {endpoint}")
+    assert message.startswith("no worker connected for ") and f"(worker_wait {WORKER_WAIT:g} s)" in message
     assert f"crystalbox worker --connect {endpoint}" in message
     assert f"resume with `crystalbox run --resume {out / 'run.mcap'} --out {out}`" in message
     # The progress said so as soon as the worker went, before the run gave up.
@@ -97,7 +97,7 @@ def test_no_worker_ever_fails_the_command_after_worker_wait_naming_the_endpoint(
                             cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
     line = result.stderr.strip().splitlines()[-1]
-    assert line.startswith(f"crystalbox: error: no worker connected for 2 s on {endpoint}")
+    assert line.startswith("crystalbox: error: no worker connected for ") and "(worker_wait 2 s)" in line
     assert f"crystalbox worker --connect {endpoint}" in line and "nothing of this run was logged" in line
     assert not (out / "run.mcap").exists() and not (out / "run.mcap.partial").exists()
     bad = subprocess.run([str(CRYSTALBOX), "run", str(short_toml), "--worker-wait", "0", "--out", str(out)],
