@@ -65,6 +65,7 @@ import contextlib
 import dataclasses
 import logging
 import signal
+import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -218,12 +219,10 @@ def _run_in(directory: RunDirectory, config: SearchConfig, settings: RunSettings
     # Read before anything is written: the resume log may be out_dir/run.mcap itself.
     resumed = _resume_from(settings.resume, problem, config)
     run_id = settings.run_id or uuid.uuid4().hex
-    # Prepared in the background (a kernel load takes a while), overlapping the search.
-    preparing = None
-    if settings.log and trajectory is not None:
-        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="trajectories")
-        preparing = pool.submit(trajectory, problem)
-        pool.shutdown(wait=False)
+    # Prepared in the background (a kernel load takes a while, a cold compile tens of
+    # seconds), overlapping the search; in a daemon thread, which an interrupted run does
+    # not wait for at exit (an executor's thread it would).
+    preparing = None if not settings.log or trajectory is None else _in_background(trajectory, problem)
     resumed_from = None if resumed is None else {"path": str(settings.resume.resolve()), "run_id": resumed.run_id,
                                                   "generation": resumed.generation}
     logger.info("run of %s: seed %d, population %d, %d generations, %s", problem.name, config.gp.seed,
@@ -274,6 +273,22 @@ def _run_in(directory: RunDirectory, config: SearchConfig, settings: RunSettings
         run_log=None if log is None else directory.log, receipts=receipts,
         log_seconds=0.0 if log is None else log.writer.seconds,
     )
+
+
+def _in_background(function: Callable, *arguments: object) -> concurrent.futures.Future:
+    """``function(*arguments)`` in a daemon thread, its result or exception in the future returned."""
+    future: concurrent.futures.Future = concurrent.futures.Future()
+
+    def work() -> None:
+        if not future.set_running_or_notify_cancel():
+            return
+        try:
+            future.set_result(function(*arguments))
+        except BaseException as error:  # handed to whoever waits on the future
+            future.set_exception(error)
+
+    threading.Thread(target=work, name="trajectories", daemon=True).start()
+    return future
 
 
 def _resume_from(path: Path | None, problem: Problem, config: SearchConfig) -> ResumeState | None:

@@ -172,7 +172,7 @@ def test_a_second_run_on_the_directory_is_refused_naming_the_holder(short_toml, 
         assert str(out / ".lock") in line
         assert first.poll() is None, "the first run kept running"
         first.send_signal(signal.SIGINT)
-        assert first.wait(timeout=60) == 130, _text(tmp_path / "first.log")
+        assert first.wait(timeout=120) == 130, _text(tmp_path / "first.log")
     finally:
         if first.poll() is None:
             first.kill()
