@@ -279,13 +279,13 @@ def _run_held(args: argparse.Namespace, config: SearchConfig, settings: RunSetti
         say(f"evaluation kernel compiled in {compiled:.0f} s (cached for the workers and later runs)")
     service = None
     service_log = Path(out) / "logs" / "analysis-service.log"
-    if args.analyze:
-        service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws, service_log,
-                                         out=Path(out), run_id=settings.run_id)
     searched = settings.applied(config)
     display = ProgressDisplay(searched.gp.generations, [kind.value for kind in searched.problem.objectives.costs],
                               over_bus=not settings.in_process)
     try:
+        if args.analyze:
+            service = start_analysis_service(args.listen or DEFAULT_ROUTER_ENDPOINT, args.analysis_laws, service_log,
+                                             out=Path(out), run_id=settings.run_id)
         with display:
             result = run_search(config, settings, evaluator=LocalEvaluator() if settings.in_process else None,
                                 progress=display, trajectory=fast_trajectory, directory=directory)

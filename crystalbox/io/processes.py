@@ -89,8 +89,8 @@ def start_crystalbox(arguments: Sequence[str], *, log: str | Path | None = None,
     Returns
     -------
     subprocess.Popen
-        The child, in a process group of its own (a terminal's Ctrl-C is this process's
-        to pass on); stdin is ``/dev/null``. Stop it with :func:`stop_processes`. A child
+        The child; stdin is ``/dev/null``; with a ``log``, in a process group of its own
+        (a terminal's Ctrl-C is this process's to pass on). Stop it with :func:`stop_processes`. A child
         that calls :func:`exit_with_parent` stops when this process dies.
 
     Raises
@@ -101,10 +101,10 @@ def start_crystalbox(arguments: Sequence[str], *, log: str | Path | None = None,
     command = [*crystalbox_command(), *arguments]
     lifeline = _lifeline_read_end()
     env = {**os.environ, **(environment or {}), LIFELINE_ENV: str(lifeline)}
-    # Its own process group: a Ctrl-C at the terminal reaches this process alone, which
-    # then stops its children in order (its supervisor knows those deaths are the stop's).
-    if log is None:
-        return subprocess.Popen(command, stdin=subprocess.DEVNULL, env=env, pass_fds=(lifeline,), process_group=0)
+    if log is None:  # it shares the terminal, and so this process group (a background group may not write there)
+        return subprocess.Popen(command, stdin=subprocess.DEVNULL, env=env, pass_fds=(lifeline,))
+    # A child with its own log gets its own process group: a Ctrl-C at the terminal reaches
+    # this process alone, which then stops its children in order.
     path = Path(log)
     path.parent.mkdir(parents=True, exist_ok=True)
     # The child holds its own copy of the descriptor: ours is closed as soon as it has started.
@@ -311,8 +311,9 @@ class Supervisor:
             self._thread.start()
 
     def stop_restarting(self) -> None:
-        """Restart no child from now on: the deaths that follow are the stop's (a signal to the
-        whole process group), expected, and neither restarted nor warned about.
+        """Restart no child from now on: the deaths that follow are the stop's (a signal the
+        children share with this process, or the one it passes on), expected, and neither
+        restarted nor warned about.
 
         Only sets an event: safe to call from a signal handler.
         """
