@@ -3,6 +3,7 @@ problem, an in-process router, worker processes (tests/bus and tests/security us
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
@@ -16,7 +17,7 @@ import numpy as np
 import pytest
 
 from crystalbox import Evaluation, Problem, ProblemConfig, load_config
-from crystalbox.io.bus import Bus, free_tcp_endpoint
+from crystalbox.io.bus import OPEN_BUS, Bus, free_tcp_endpoint
 from crystalbox.io.processes import start_crystalbox, stop_processes
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -143,3 +144,21 @@ def log_event() -> type[LogEvent]:
 @pytest.fixture
 def same() -> Callable[[Evaluation, Evaluation], bool]:
     return same_evaluation
+
+
+@contextlib.contextmanager
+def worker_thread(endpoint: str, worker_id: str, evaluator: str = "noop") -> Iterator[None]:
+    """The real worker loop (``workers.service.run_worker``) on a thread of this process, stopped on exit:
+    fast where no kernel is needed."""
+    from workers.service import run_worker
+
+    stop = threading.Event()
+    thread = threading.Thread(target=run_worker, args=(endpoint,), daemon=True, name=f"worker {worker_id}",
+                              kwargs={"worker_id": worker_id, "evaluator": evaluator, "stop": stop,
+                                      "settings": OPEN_BUS})
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=10)

@@ -8,11 +8,8 @@ Zenoh session that declares an honest worker's liveliness token.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import threading
 import time
-from collections.abc import Iterator
 
 import pytest
 import zenoh
@@ -22,7 +19,9 @@ from crystalbox.io.bus import OPEN_BUS, client_config
 from crystalbox.io.dispatch import DispatchError, Dispatcher, DispatchSettings, NoWorkers, WorkerEvent, \
     WorkerEventKind
 from crystalbox.io.keys import worker_token_key
-from workers.service import noop_evaluator, run_worker
+from workers.service import noop_evaluator
+
+from ..conftest import worker_thread
 
 JOIN_TIMEOUT = 20.0  # an in-process noop worker joins in well under a second
 ROUTED_TIMEOUT = 10.0
@@ -31,21 +30,6 @@ ROUTED_TIMEOUT = 10.0
 @pytest.fixture(scope="module")
 def laws(short_problem):
     return random_laws(short_problem.primitives, 12, seed=20261218)
-
-
-@contextlib.contextmanager
-def worker_thread(endpoint: str, worker_id: str, evaluator: str = "noop") -> Iterator[None]:
-    """The real worker loop (:func:`run_worker`) on a thread of this process, stopped on exit."""
-    stop = threading.Event()
-    thread = threading.Thread(target=run_worker, args=(endpoint,), daemon=True, name=f"worker {worker_id}",
-                              kwargs={"worker_id": worker_id, "evaluator": evaluator, "stop": stop,
-                                      "settings": OPEN_BUS})
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(timeout=10)
 
 
 def admin_record(session: zenoh.Session, router_zid: str, token: str) -> dict:

@@ -8,7 +8,6 @@ worker`` process serves it and is SIGKILLed in the middle of the run.
 from __future__ import annotations
 
 import io
-import math
 import subprocess
 import sys
 from pathlib import Path
@@ -26,19 +25,6 @@ ROOT = Path(__file__).resolve().parents[2]
 CRYSTALBOX = Path(sys.executable).with_name("crystalbox")
 OVERRIDES = {"population": 16, "generations": 3, "seed": 5}
 WORKER_WAIT = 3.0
-
-
-@pytest.fixture(scope="module")
-def short_toml(tmp_path_factory) -> Path:
-    """The sync preset over 50 periods at 1000 samples, without its target (runs go the full length)."""
-    text = (ROOT / "examples" / "sync.toml").read_text()
-    t_end = 50 * 2 * math.pi / math.log(4)
-    text = (text.replace("t_end = 9064.720283654387", f"t_end = {t_end!r}")
-            .replace("n_samples = 40000", "n_samples = 1000")
-            .replace("target = 0.0 ", "# no target "))
-    path = tmp_path_factory.mktemp("config") / "short.toml"
-    path.write_text(text)
-    return path
 
 
 @pytest.mark.slow

@@ -55,7 +55,9 @@ from crystalbox.io.protocol import (
     problem_hash,
 )
 from workers import LocalEvaluator
-from workers.service import noop_evaluator, run_worker
+from workers.service import noop_evaluator
+
+from ..conftest import worker_thread
 
 ROOT = Path(__file__).resolve().parents[2]
 HONEST = "honest"
@@ -324,21 +326,6 @@ def test_without_a_router_that_names_the_session_two_answers_resolve_nothing(sho
     finally:
         stop_processes([worker], 10.0)
         router.close()
-
-
-@contextlib.contextmanager
-def worker_thread(endpoint: str, worker_id: str, evaluator: str = "noop") -> Iterator[None]:
-    """The real worker loop (:func:`run_worker`) on a thread of this process: fast where no kernel is needed."""
-    stop = threading.Event()
-    thread = threading.Thread(target=run_worker, args=(endpoint,), daemon=True, name=f"worker {worker_id}",
-                              kwargs={"worker_id": worker_id, "evaluator": evaluator, "stop": stop,
-                                      "settings": OPEN_BUS})
-    thread.start()
-    try:
-        yield
-    finally:
-        stop.set()
-        thread.join(timeout=10)
 
 
 def test_without_a_router_that_names_the_session_a_rogue_does_not_win_when_the_honest_reply_is_late(
