@@ -388,7 +388,6 @@ def run_isolated(
     process = context.Process(target=_child,
                               args=(sending, task, logging.getLogger().getEffectiveLevel(), max_memory_mb),
                               name="crystalbox-analysis", daemon=True)
-    began = time.perf_counter()
     watch = _Watch(started=time.monotonic())
     try:
         process.start()
@@ -405,10 +404,10 @@ def run_isolated(
             process.kill()
         process.join(5.0)
     if watch.value is not None and not failure:
-        return Outcome(value=watch.value, finished=tuple(watch.finished), seconds=time.perf_counter() - began)
+        return Outcome(value=watch.value, finished=tuple(watch.finished), seconds=time.monotonic() - watch.started)
     return Outcome(value=None, finished=tuple(watch.finished), running=watch.running,
                    failure=failure or "the analysis process ended without a result",
-                   seconds=time.perf_counter() - began)
+                   seconds=time.monotonic() - watch.started)
 
 
 def _follow(process, receiving, watch: _Watch, deadline: float, stage_deadlines: Mapping[Stage, float],

@@ -34,7 +34,7 @@ from crystalbox.terminal import printable
 
 from .branches import ContinuationResult
 from .figures import draw_arnold_tongue, draw_bifurcation, draw_kuramoto, draw_parameter_plane, save
-from .study import LawStudy, Stage, StageStatus, locked_at
+from .study import LawStudy, Stage, StageResult, StageStatus, locked_at
 from .tongue import ArnoldTongue
 
 #: |ΔΩ| below this is drawn as locked in the Arnold tongue.
@@ -424,7 +424,7 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
         # that failed or was skipped: the simplification, the closed form of a large
         # network); every stage's own status is in "stages".
         "status": "ok" if analysis is not None else (str(unsuccessful[0].status) if unsuccessful else "failed"),
-        "message": "; ".join(f"{s.stage}: {s.status}: {s.message}" for s in study.unsuccessful) or None,
+        "message": "; ".join(f"{s.stage}: {s.status}: {s.message}" for s in unsuccessful) or None,
         "stages": [s.to_json() for s in study.stages],
         "law": {"tree": law_to_wire(study.law), "infix": to_infix(study.law)},
         "seconds": study.seconds,
@@ -475,8 +475,8 @@ def refused_record(index: int, tree: Mapping[str, Any], reason: str, *, run_id: 
 
     No infix: a tree beyond the limits may be too deep to print.
     """
-    stage = {"stage": str(Stage.ADMISSION), "title": "the service's limits", "status": str(StageStatus.FAILED),
-             "message": reason, "seconds": 0.0}
+    stage = StageResult(stage=Stage.ADMISSION, title="the service's limits", status=StageStatus.FAILED,
+                        message=reason).to_json()
     wire = {"tokens": list(tree["tokens"]), "constants": dict(tree["constants"])}
     return {"run_id": run_id, "front_index": index, "source": source, "status": str(StageStatus.FAILED),
             "message": f"{Stage.ADMISSION}: {StageStatus.FAILED}: {reason}", "stages": [stage],

@@ -301,12 +301,12 @@ def _resume_from(path: Path | None, problem: Problem, config: SearchConfig) -> R
     if path is None:
         return None
     log = read_run_log(path, analysis=False)
-    # Before looking at the generations: damage may have cost them, and a log whose only
-    # generations were lost must be refused, not restarted (in place, that would drop them).
+    if log.generations:
+        return resume_state(log, problem, config.gp)  # which makes the two checks below first
+    # No generation left: damage may have cost them, and a log whose only generations were
+    # lost must be refused, not restarted (in place, that would drop them).
     check_resumable(log)
     check_same_run(log, problem, config.gp)
-    if log.generations:
-        return resume_state(log, problem, config.gp)
     logger.warning("%s holds no complete generation: the run starts again from its configuration and seed %d",
                    path, config.gp.seed)
     return None

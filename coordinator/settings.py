@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-import re
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -28,6 +27,7 @@ from crystalbox.errors import ConfigError, CrystalboxError
 from crystalbox.evaluation import with_measure
 from crystalbox.frequency import FrequencyMeasure
 from crystalbox.io.dispatch import DispatchSettings
+from crystalbox.io.keys import is_run_id
 from crystalbox.io.protocol import problem_from_wire, problem_hash
 from crystalbox.problem import ConstantFit, ConstantOptimizer, Problem
 
@@ -239,9 +239,6 @@ def logged_search_config(run: Mapping[str, Any], where: str) -> SearchConfig:
     return config
 
 
-_RUN_ID = re.compile(r"[A-Za-z0-9_.-]{1,128}")
-
-
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RunSettings:
     """How one run is carried out (``crystalbox run``'s options), validated as it is built.
@@ -338,7 +335,7 @@ class RunSettings:
         if self.worker_wait is not None and self.in_process:
             raise ConfigError("worker_wait (--worker-wait) bounds the wait for workers over the bus; workers=0 "
                               "(--workers 0) evaluates in this process, with no worker to wait for: drop one of them")
-        if self.run_id is not None and (not isinstance(self.run_id, str) or not _RUN_ID.fullmatch(self.run_id)):
+        if self.run_id is not None and not is_run_id(self.run_id):
             raise ConfigError(f"run_id must be 1-128 characters from [A-Za-z0-9_.-], got {self.run_id!r:.80}")
         if self.measure is not None and not isinstance(self.measure, FrequencyMeasure):
             known = [m.value for m in FrequencyMeasure]

@@ -185,16 +185,6 @@ class ProblemCache:
         self._rejected: collections.OrderedDict[str, str] = collections.OrderedDict()
         self._failed: dict[str, tuple[float, ErrorCode, str]] = {}
 
-    def get(self, problem_hash: str) -> tuple[Problem, Evaluator]:
-        """The problem and its evaluator (:meth:`problem`, then :meth:`evaluator`).
-
-        Raises
-        ------
-        ProblemUnavailable
-            As :meth:`problem` and :meth:`evaluator`.
-        """
-        return self.problem(problem_hash), self.evaluator(problem_hash)
-
     def is_built(self, problem_hash: str) -> bool:
         """Whether the evaluator of this (admitted) problem is built: no set-up left to pay for."""
         return problem_hash in self._entries

@@ -373,10 +373,11 @@ def analysis_service_command(args: argparse.Namespace) -> int:
 
     from ..errors import ConfigError
     from ..io.bus import Bus
+    from ..io.keys import is_run_id
     from ..io.runlog import ANALYSIS_LOG_NAME
     from ..terminal import printable
 
-    if args.run_id is not None and not re.fullmatch(r"[A-Za-z0-9_.-]{1,128}", args.run_id):
+    if args.run_id is not None and not is_run_id(args.run_id):
         raise ConfigError(f"--run-id {args.run_id!r:.80}: a run id is 1 to 128 of A-Z a-z 0-9 _ . -")
     # From the run that started this service (start_analysis_service), and for it alone:
     # not left in the environment of this process' children.

@@ -41,6 +41,11 @@ def _check(value: str, what: str) -> str:
     return value
 
 
+def is_run_id(value: object) -> bool:
+    """Whether ``value`` is a run id: one key segment, 1-128 characters from [A-Za-z0-9_.-]."""
+    return isinstance(value, str) and _SEGMENT.fullmatch(value) is not None
+
+
 def check_namespace(namespace: str) -> str:
     """A namespace: empty, or '/'-separated segments of [A-Za-z0-9_.-].
 

@@ -343,10 +343,6 @@ class Supervisor:
         with self._lock:
             return [slot.process for slot in self._slots]
 
-    def alive(self) -> int:
-        """How many children are running now."""
-        return sum(process.poll() is None for process in self.processes)
-
     @property
     def exhausted(self) -> bool:
         """Whether every slot was given up: no child runs, and none will be started again."""
