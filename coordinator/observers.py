@@ -223,7 +223,7 @@ class ProgressObserver(SearchObserver):
             return
         if last is None or last.generation != asked.generation:  # every law was a cache hit
             last = Progress(generation=asked.generation, done=len(asked.laws), total=len(asked.laws), per_second=0.0,
-                            workers_alive=0, best_first_cost=None, cache_hits=asked.cache_hits)
+                            workers_alive=told.workers or 0, best_first_cost=None, cache_hits=asked.cache_hits)
         self._report(dataclasses.replace(last, best_first_cost=self._best, best_costs=self._best_costs, told=True))
 
 
