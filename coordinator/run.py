@@ -252,7 +252,7 @@ def _run_in(directory: RunDirectory, config: SearchConfig, settings: RunSettings
     except OutputWriteError as error:
         if log is not None:
             log.close_after_failure(cut=log.holds(error.path))
-        raise error.explained(_after_failed_write(error, directory, front_files, hint)) from error.error
+        raise error.explained(_after_failed_write(error, front_files, hint)) from error.error
     except KeyboardInterrupt:
         if log is not None:
             log.close_after_failure(cut=False)
@@ -312,7 +312,7 @@ def _resume_from(path: Path | None, problem: Problem, config: SearchConfig) -> R
     return None
 
 
-def _after_failed_write(error: OutputWriteError, directory: RunDirectory, front_files: FrontFilesObserver,
+def _after_failed_write(error: OutputWriteError, front_files: FrontFilesObserver,
                         hint: Callable[[], str]) -> str:
     """What a failed write leaves and how to go on, for the one-line error."""
     done = list(front_files.written)
@@ -373,7 +373,7 @@ class _RunLogFile:
             failed = error if isinstance(error, OutputWriteError) else OutputWriteError(self.directory.current_log,
                                                                                          error)
             self._finish_failed()
-            raise failed.explained(_after_failed_write(failed, self.directory, front_files, self.hint)) \
+            raise failed.explained(_after_failed_write(failed, front_files, self.hint)) \
                 from error
         logger.info("run log finished: %s", self.directory.log)
 

@@ -27,6 +27,7 @@ from .common import (
     count_type,
     law_and_problem,
     say,
+    seconds_type,
 )
 
 #: Seconds the analysis waits for the workers to return one problem's simulations.
@@ -74,16 +75,6 @@ def _point(text: str) -> dict[str, float]:
     if not text.strip():
         return {}
     return dict(constant_assignment(part) for part in text.split(","))
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
-    return value
 
 
 def _add_tree_limit_arguments(parser) -> None:
@@ -172,12 +163,12 @@ def add_commands(commands) -> None:
     sv.add_argument("--laws", type=count_type(0), default=0, metavar="N",
                     help="analyse only the first N laws of a front; the report says how many it has "
                     "(default 0: the service's cap, 32)")
-    sv.add_argument("--law-deadline", type=_seconds, default=600.0, metavar="S",
+    sv.add_argument("--law-deadline", type=seconds_type, default=600.0, metavar="S",
                     help="seconds the analysis of one law (and the Arnold tongue) may take before its process is "
                     "stopped and the law reported as failed (default 600)")
-    sv.add_argument("--simplification-deadline", type=_seconds, default=60.0, metavar="S",
+    sv.add_argument("--simplification-deadline", type=seconds_type, default=60.0, metavar="S",
                     help="seconds the symbolic simplification of one law may take (default 60)")
-    sv.add_argument("--front-deadline", type=_seconds, default=7200.0, metavar="S",
+    sv.add_argument("--front-deadline", type=seconds_type, default=7200.0, metavar="S",
                     help="seconds the analysis of a whole front may take; the laws not reached by then are reported "
                     "as not analysed (default 7200)")
     sv.add_argument("--max-memory", type=count_type(64), default=None, metavar="MB",

@@ -124,3 +124,14 @@ def count_type(minimum: int):
         return value
 
     return parse
+
+
+def seconds_type(text: str) -> float:
+    """An argparse type: a finite number of seconds > 0, else a usage error (exit 2)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
+    return value

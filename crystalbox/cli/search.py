@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..io.endpoints import DEFAULT_ROUTER_ENDPOINT
-from .common import add_measure_argument, add_namespace_argument, count_type, say
+from .common import add_measure_argument, add_namespace_argument, count_type, say, seconds_type
 
 if TYPE_CHECKING:
     from coordinator import RunSettings, SearchConfig
@@ -45,7 +45,7 @@ def add_commands(commands) -> None:
                     help="continue a killed run from its last complete generation; the configuration and overrides "
                     "are the logged ones (any given must match); a log with no complete generation starts the "
                     "run again from its configuration and seed")
-    rn.add_argument("--worker-wait", type=_seconds, metavar="S",
+    rn.add_argument("--worker-wait", type=seconds_type, metavar="S",
                     help="fail the run (its log resumable) after S seconds with no worker connected "
                     "(default: wait, warning every few seconds); for runs over the bus, refused with --workers 0")
     rn.add_argument("--insecure", action="store_true",
@@ -209,16 +209,6 @@ def _duration(seconds: float | None) -> str:
         return "-"
     seconds = int(round(seconds))
     return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
-
-
-def _seconds(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a number of seconds > 0, got {text!r}")
-    return value
 
 
 def run_command(args: argparse.Namespace) -> int:
