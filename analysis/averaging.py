@@ -469,7 +469,8 @@ def average(
         origin_linearisation=origin,
     )
     if method is AveragingMethod.NUMERICAL:
-        system = _with_converged_quadrature(system, problem, quadrature_tolerance, max_quadrature_nodes)
+        system = with_converged_quadrature(system, probe_states(system, problem), quadrature_tolerance,
+                                           max_quadrature_nodes)
     logger.debug("averaged %s (%s): %s", prepared.folded, method, rhs)
     return system
 
@@ -515,10 +516,14 @@ def probe_states(system: AveragedSystem, problem: Problem) -> list[np.ndarray]:
     return states
 
 
-def _with_converged_quadrature(
-    system: AveragedSystem, problem: Problem, tolerance: float, max_nodes: int
+def with_converged_quadrature(
+    system: AveragedSystem, probes: Sequence[np.ndarray], tolerance: float, max_nodes: int
 ) -> AveragedSystem:
-    probes = probe_states(system, problem)
+    """``system`` with its trapezoid node count doubled from 32 until converged at ``probes``.
+
+    Converged: the vector field and the Jacobian at every probe state change by less than
+    ``tolerance`` (on values scaled by ``1 + |value|``); at ``max_nodes`` a warning is logged.
+    """
 
     def sample(nodes: int) -> np.ndarray:
         parts = []
