@@ -14,11 +14,29 @@ wrapped), so a branch that closes modulo 2π may end at a phase shifted by 2π.
 from __future__ import annotations
 
 import enum
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from crystalbox.records import json_number
+
+
+def wrap_phase(phase):
+    """A phase, or an array of phases, in (−π, π] (within 1e-12 of −π counts as π)."""
+    wrapped = np.remainder(np.asarray(phase, dtype=float) + math.pi, 2.0 * math.pi) - math.pi
+    wrapped = np.where(wrapped <= -math.pi + 1e-12, math.pi, wrapped)
+    return float(wrapped) if wrapped.ndim == 0 else wrapped
+
+
+def wrapped(state: Sequence[float], phases: Sequence[int]) -> list[float]:
+    """``state`` with the components at ``phases`` wrapped into (−π, π] (non-finite ones kept)."""
+    out = [float(s) for s in state]
+    for i in phases:
+        if math.isfinite(out[i]):
+            out[i] = wrap_phase(out[i])
+    return out
 
 
 class PointKind(enum.StrEnum):
@@ -28,6 +46,12 @@ class PointKind(enum.StrEnum):
     HOPF = "hopf"  # a complex-conjugate pair crosses the imaginary axis
     BRANCH = "branch"  # det(F_x) = 0 without a parameter turn: several branches cross
     ENDPOINT = "endpoint"  # where a branch stops; the reason is in SpecialPoint.end_reason
+    # Points of periodic orbits (analysis.cycles for the averaged system, analysis.orbits
+    # for the full one), reported beside those of the equilibria:
+    CYCLE_END = "cycle_end"  # a libration cycle turns into a rotation (an amplitude reaches 0) or its period diverges
+    CYCLE_FOLD = "cycle_fold"  # a fold of cycles: a Floquet multiplier through +1
+    TORUS = "torus"  # Neimark–Sacker: a complex pair of multipliers through the unit circle
+    PERIOD_DOUBLING = "period_doubling"  # a multiplier through −1
 
 
 class EndReason(enum.StrEnum):
@@ -89,6 +113,11 @@ class SpecialPoint:
         For end points only.
     engine
         ``"crystalbox"`` or ``"auto07p"``.
+    lyapunov, criticality
+        For Hopf points: the first Lyapunov coefficient l1 (:mod:`analysis.lyapunov`) and
+        ``"super"`` (l1 < 0: a stable cycle is born on the side where the equilibrium is
+        unstable), ``"sub"`` (l1 > 0: an unstable cycle on the stable side) or
+        ``"degenerate"``; None elsewhere or where it was not computed.
     """
 
     kind: PointKind
@@ -103,13 +132,18 @@ class SpecialPoint:
     meaning: str
     end_reason: EndReason | None = None
     engine: str = "crystalbox"
+    lyapunov: float | None = None
+    criticality: str | None = None
 
-    def to_json(self) -> dict:
-        """Plain-JSON form (keys ``kind``, ``param``, ``state``, ``located`` are a fixed contract)."""
+    def to_json(self, phases: Sequence[int] = ()) -> dict:
+        """Plain-JSON form (keys ``kind``, ``param``, ``state``, ``located`` are a fixed contract).
+
+        The state components at the indices ``phases`` are wrapped into (−π, π].
+        """
         return {
             "kind": str(self.kind),
             "param": json_number(self.value),
-            "state": [json_number(s) for s in self.state],
+            "state": [json_number(s) for s in wrapped(self.state, phases)],
             "located": bool(self.located),
             "bracket": [json_number(b) for b in self.bracket],
             "residual": json_number(self.residual),
@@ -118,6 +152,8 @@ class SpecialPoint:
             "meaning": self.meaning,
             "end_reason": None if self.end_reason is None else str(self.end_reason),
             "engine": self.engine,
+            "lyapunov": None if self.lyapunov is None else json_number(self.lyapunov),
+            "criticality": self.criticality,
         }
 
 
@@ -157,12 +193,15 @@ class Branch:
     def __len__(self) -> int:
         return int(self.values.shape[0])
 
-    def to_json(self) -> dict:
-        """Plain-JSON form (keys ``param``, ``states``, ``stable`` are a fixed contract)."""
+    def to_json(self, phases: Sequence[int] = ()) -> dict:
+        """Plain-JSON form (keys ``param``, ``states``, ``stable`` are a fixed contract).
+
+        The state columns at the indices ``phases`` are wrapped into (−π, π].
+        """
         return {
             "parameter": self.parameter,
             "param": [json_number(v) for v in self.values],
-            "states": [[json_number(s) for s in row] for row in self.states],
+            "states": [[json_number(s) for s in wrapped(row, phases)] for row in self.states],
             "stable": [bool(s) for s in self.stable],
             "unstable_count": [int(u) for u in self.unstable_count],
             "ends": [str(e) for e in self.ends],
@@ -202,16 +241,25 @@ class ContinuationResult:
         points = [p for b in self.branches for p in b.special_points]
         return tuple(sorted(points, key=lambda p: (p.value, p.branch, str(p.kind))))
 
+    @property
+    def phase_columns(self) -> tuple[int, ...]:
+        """Indices of the phase differences ``psi<j>`` among the state components."""
+        return tuple(i for i, name in enumerate(self.state_names) if name.startswith("psi"))
+
     def to_json(self) -> dict:
-        """Plain-JSON form: ``parameter, bounds, state_names, fixed, engine, branches, special_points``."""
+        """Plain-JSON form: ``parameter, bounds, state_names, fixed, engine, branches, special_points``.
+
+        Phases are wrapped into (−π, π] (along :attr:`branches` they are continuous).
+        """
+        phases = self.phase_columns
         return {
             "parameter": self.parameter,
             "bounds": [json_number(self.bounds[0]), json_number(self.bounds[1])],
             "state_names": list(self.state_names),
             "fixed": {k: json_number(v) for k, v in self.fixed.items()},
             "engine": self.engine,
-            "branches": [b.to_json() for b in self.branches],
-            "special_points": [p.to_json() for p in self.special_points],
+            "branches": [b.to_json(phases) for b in self.branches],
+            "special_points": [p.to_json(phases) for p in self.special_points],
         }
 
 

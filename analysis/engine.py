@@ -20,6 +20,7 @@ its contour grid. No code here asks which engine it has.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -28,8 +29,9 @@ from crystalbox import ControlLaw, Problem
 
 from .arclength import ContinuationProblem
 from .averaging import AveragingMethod
-from .branches import ContinuationResult
+from .branches import ContinuationResult, PointKind, SpecialPoint
 from .continuation import CRYSTALBOX
+from .lyapunov import Criticality, hopf_lyapunov
 from .parameters import continuation_parameter
 
 #: ``(parameter value, state)`` equilibria a continuation starts from.
@@ -83,7 +85,44 @@ def continue_equilibria(problem: ContinuationProblem, *, engine: Engine = CRYSTA
         When the engine cannot run here (for AUTO-07p: :class:`~analysis.auto07p.Auto07pError`
         naming the missing package or compiler, or the failing compile or run).
     """
-    return engine.run(problem, starts=starts)
+    return with_criticality(problem, engine.run(problem, starts=starts))
+
+
+def with_criticality(problem: ContinuationProblem, result: ContinuationResult) -> ContinuationResult:
+    """``result`` with the first Lyapunov coefficient and the criticality of every Hopf point.
+
+    Computed here, after any engine, so that both engines' Hopf points say the same
+    (:func:`analysis.lyapunov.hopf_lyapunov`); a point where it cannot be computed (the
+    pair is not on the imaginary axis to the tolerance, a singular Jacobian) keeps None.
+    """
+    branches = []
+    for branch in result.branches:
+        points = []
+        for point in branch.special_points:
+            if point.kind is PointKind.HOPF and point.located:
+                point = _classified(problem, point)
+            points.append(point)
+        branches.append(replace(branch, special_points=tuple(points)))
+    return replace(result, branches=tuple(branches))
+
+
+def _classified(problem: ContinuationProblem, point: SpecialPoint) -> SpecialPoint:
+    try:
+        form = hopf_lyapunov(problem, np.asarray(point.state), point.value)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return point
+    l1 = form.lyapunov
+    if l1.criticality is Criticality.SUPER:
+        what = ("supercritical (first Lyapunov coefficient l1 = "
+                f"{l1.coefficient:.4g} < 0): a stable limit cycle is born on the side where the locked state is "
+                "unstable; it grows like the square root of the distance")
+    elif l1.criticality is Criticality.SUB:
+        what = (f"subcritical (l1 = {l1.coefficient:.4g} > 0): an unstable limit cycle exists on the side where "
+                "the locked state is stable; crossing the point the system jumps to a distant attractor")
+    else:
+        what = f"degenerate (l1 = {l1.coefficient:.3g} within its error {l1.error:.2g} of 0: a Bautin point?)"
+    return replace(point, lyapunov=l1.coefficient, criticality=str(l1.criticality),
+                   meaning=f"{point.meaning}; {what}")
 
 
 def continue_law(

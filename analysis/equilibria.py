@@ -38,6 +38,7 @@ from scipy.integrate import LSODA
 from scipy.optimize import brentq
 
 from .averaging import AMPLITUDE_FLOOR, AveragedSystem
+from .branches import wrap_phase
 
 logger = logging.getLogger(__name__)
 
@@ -151,11 +152,6 @@ class EquilibriumSearch:
     newton_converged: int
 
 
-def _wrap(phase: float) -> float:
-    wrapped = math.remainder(phase, 2.0 * math.pi)
-    return math.pi if wrapped <= -math.pi + 1e-12 else wrapped
-
-
 def normalise(state: np.ndarray, size: int) -> np.ndarray:
     """Fold negative amplitudes into the phases and wrap the phases into (−π, π].
 
@@ -169,7 +165,7 @@ def normalise(state: np.ndarray, size: int) -> np.ndarray:
         if out[j] < 0:
             out[j] = -out[j]
             out[size + j - 1] += math.pi
-    out[size:] = [_wrap(p) for p in out[size:]]
+    out[size:] = wrap_phase(out[size:])
     return out
 
 
@@ -291,7 +287,7 @@ def start_states(system: AveragedSystem, base_amplitudes: np.ndarray, settings: 
 
 def _same(a: np.ndarray, b: np.ndarray, size: int) -> bool:
     amplitude = np.max(np.abs(a[:size] - b[:size]) / (1e-3 + np.abs(a[:size])))
-    phase = max((abs(_wrap(x - y)) for x, y in zip(a[size:], b[size:])), default=0.0)
+    phase = max((abs(wrap_phase(x - y)) for x, y in zip(a[size:], b[size:])), default=0.0)
     return amplitude < 1e-6 and phase < 1e-6
 
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from .branches import ContinuationResult, Curve, PointKind
+from .branches import ContinuationResult, Curve, PointKind, wrap_phase
 from .tongue import ArnoldTongue
 
 _DPI = 120
@@ -42,6 +42,15 @@ def _runs(mask: np.ndarray) -> list[slice]:
     return [slice(int(a), int(min(b, mask.size))) for a, b in zip(starts, stops)]
 
 
+def _plotted(values: np.ndarray, column: np.ndarray, phase: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A branch's column ready to plot: a phase wrapped into (−π, π], with a gap where it wraps."""
+    if not phase:
+        return values, column
+    wrapped = wrap_phase(column)
+    jumps = np.flatnonzero(np.abs(np.diff(wrapped)) > np.pi) + 1
+    return np.insert(values.astype(float), jumps, np.nan), np.insert(wrapped, jumps, np.nan)
+
+
 def draw_bifurcation(
     results: Sequence[tuple[str, ContinuationResult]],
     *,
@@ -51,7 +60,7 @@ def draw_bifurcation(
     """One panel per state component against the continuation parameter.
 
     Stable parts of a branch are solid, unstable parts dashed; folds, Hopf and branch
-    points are marked. ``results`` pairs a legend label (``"c = 0.022"``) with a
+    points are marked; phases are drawn wrapped into (−π, π]. ``results`` pairs a legend label (``"c = 0.022"``) with a
     continuation result; all share one parameter.
     """
     if not results:
@@ -67,9 +76,10 @@ def draw_bifurcation(
             for run in _runs(np.asarray(branch.stable, dtype=bool)):
                 stable = bool(branch.stable[run.start])
                 for ax, i in zip(axes, indices):
+                    x, y = _plotted(branch.values[run], branch.states[run, i], result.state_names[i].startswith("psi"))
                     ax.plot(
-                        branch.values[run],
-                        branch.states[run, i],
+                        x,
+                        y,
                         color=colour,
                         linestyle="-" if stable else "--",
                         linewidth=1.6 if stable else 1.0,
@@ -80,8 +90,9 @@ def draw_bifurcation(
                 continue
             marker, name = _MARKERS[point.kind]
             for ax, i in zip(axes, indices):
+                y = wrap_phase(point.state[i]) if result.state_names[i].startswith("psi") else point.state[i]
                 ax.plot(
-                    point.value, point.state[i], marker=marker, color="black", markersize=6, linestyle="none",
+                    point.value, y, marker=marker, color="black", markersize=6, linestyle="none",
                     label=name if (point.kind not in marked and ax is axes[0]) else None,
                 )
             marked.add(point.kind)

@@ -54,6 +54,7 @@ from .averaging import (
     reserved_constant_names,
     with_converged_quadrature,
 )
+from .branches import wrap_phase
 from .symbolic import PreparedLaw, prepare_law, sensor_symbols
 
 _TAU = sympy.Symbol("tau", real=True)
@@ -131,12 +132,6 @@ class RotatingFrame:
         for j in self.others:
             state += [polar[j] * math.cos(relative[j]), polar[j] * math.sin(relative[j])]
         return np.array(state)
-
-
-def wrap_phase(phase):
-    """A phase (or an array of them) in (−π, π]."""
-    wrapped = -np.remainder(-np.asarray(phase, dtype=float) + math.pi, 2.0 * math.pi) + math.pi
-    return float(wrapped) if np.ndim(wrapped) == 0 else wrapped
 
 
 def rotating_frame(

@@ -16,7 +16,7 @@ from analysis.arclength import ContinuationProblem
 from analysis.branches import Branch, ContinuationResult, EndReason, PointKind, SpecialPoint
 from analysis.arclength import ContinuationSettings
 from analysis.continuation import CRYSTALBOX, Crystalbox, continuation
-from analysis.engine import Engine, continue_law
+from analysis.engine import Engine, continue_law, with_criticality
 from analysis.floquet import FloquetResult, FloquetStatus
 from analysis.parameters import continuation_parameter
 from crystalbox.records import number_from_json
@@ -97,9 +97,13 @@ def test_the_native_engine_is_the_function_behind_it(desync_problem):
     assert isinstance(engine, Engine) and isinstance(CRYSTALBOX, Engine)
     seam = continue_law(desync_problem, control, "k", (0.0, 0.2), engine=engine)
     system, continued = continuation_parameter(desync_problem, control, "k")
-    direct = continuation(ContinuationProblem(system=system, parameter=continued, bounds=(0.0, 0.2)), settings)
+    continued_problem = ContinuationProblem(system=system, parameter=continued, bounds=(0.0, 0.2))
+    direct = continuation(continued_problem, settings)
     assert seam.engine == direct.engine == "crystalbox"
-    assert json.dumps(seam.to_json()) == json.dumps(direct.to_json())
+    # The seam adds what every engine's Hopf points get: l1 and the criticality.
+    assert json.dumps(seam.to_json()) == json.dumps(with_criticality(continued_problem, direct).to_json())
+    (hopf,) = [p for p in seam.special_points if p.kind is PointKind.HOPF]
+    assert hopf.criticality == "super" and hopf.lyapunov < 0 and "supercritical" in hopf.meaning
     folds = [p.value for p in seam.special_points if p.kind is PointKind.FOLD]
     assert folds and folds[0] == pytest.approx(0.0163216, abs=1e-6)  # the paper case's fold (docs/continuation.md)
 
