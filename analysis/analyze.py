@@ -20,14 +20,12 @@ from crystalbox import ControlLaw, Problem, to_infix
 from crystalbox.records import json_number
 
 from .averaging import AveragedSystem, AveragingMethod, average, reduced_trajectory_start
+from .describing import orbit_validity
 from .equilibria import EquilibriumSearch, EquilibriumSettings, find_equilibria, is_synchronised
 from .overrides import apply_overrides
 from .symbolic import PreparedLaw, prepare_law
 
 logger = logging.getLogger(__name__)
-
-#: Above this ratio of the fastest linear slow rate to ω the averaging is only qualitative.
-VALIDITY_RATIO = 0.1
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -62,7 +60,7 @@ class Analysis:
         return self.prepared.law
 
     def to_json(self) -> dict:
-        """Plain JSON data: ``law, simplified, equations, state_names, equilibria, synchronised``.
+        """Plain JSON data: ``law, simplified, equations, state_names, equilibria, synchronised, warnings, notes``.
 
         ``equations`` is LaTeX (empty for a numerically averaged law); each equilibrium is
         ``{"state": {name: value}, "eigenvalues": [[re, im], …], "stable": bool}`` and the
@@ -84,6 +82,8 @@ class Analysis:
                 for e in self.search.equilibria
             ],
             "synchronised": self.synchronised,
+            "warnings": list(self.warnings),
+            "notes": list(self.search.notes),
         }
 
     def format_text(self) -> str:
@@ -174,14 +174,12 @@ def analyze(
     starts = (reduced_trajectory_start(problem), np.concatenate((base, np.zeros(problem.network.size - 1))))
     search = find_equilibria(system, base, integration_starts=starts, settings=settings)
     synchronised = is_synchronised(search, settings.amplitude_threshold)
-    warnings = []
-    omega = system.parameters.get("omega_ref", float(np.mean(problem.network.omega)))
-    fastest = float(np.max(np.abs(np.linalg.eigvals(system.origin_matrix()))))
-    if fastest > VALIDITY_RATIO * omega:
-        warnings.append(
-            f"the fastest linear slow rate is {fastest / omega:.3g} omega_ref: first-order averaging assumes "
-            "rates much smaller than the oscillation frequency, so treat these results as qualitative"
-        )
+    # Validity is judged on the orbit the prediction is about (the stable locked state, else
+    # the free oscillation), not by the law's gradient at the origin: sin ẋ0 acts with the
+    # small gain 2J1(ω̄R)/(ω̄R) there, and cos ẋ1 has no gradient but a second-order effect.
+    locked = [e for e in search.equilibria if e.stable and not e.trivial]
+    orbit = np.asarray(locked[0].state, dtype=float) if locked else starts[1]
+    warnings = list(orbit_validity(problem, prepared.law, orbit))
     return Analysis(
         problem=problem,
         prepared=prepared,

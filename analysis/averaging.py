@@ -59,6 +59,9 @@ logger = logging.getLogger(__name__)
 
 #: Amplitudes at or below this are treated as zero (phase undefined).
 AMPLITUDE_FLOOR = 1e-12
+#: Above this ratio of an effective rate on the orbit to ω̄ first-order averaging is only qualitative
+#: (:func:`analysis.describing.orbit_validity`).
+VALIDITY_RATIO = 0.1
 #: Name of the reference-frequency parameter.
 REFERENCE_FREQUENCY = "omega_ref"
 

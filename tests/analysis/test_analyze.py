@@ -17,7 +17,9 @@ from .conftest import law
 def test_json_contract_on_the_desync_preset(desync_problem):
     result = analyze(desync_problem, law(desync_problem, "0"))
     data = json.loads(json.dumps(result.to_json()))  # plain JSON all the way down
-    assert set(data) == {"law", "simplified", "equations", "state_names", "equilibria", "synchronised"}
+    assert set(data) == {"law", "simplified", "equations", "state_names", "equilibria", "synchronised", "warnings",
+                         "notes"}
+    assert data["warnings"] == []  # u = 0 leaves first-order averaging valid
     assert data["law"] == "0.0" and data["simplified"] == "0"
     assert data["state_names"] == ["R0", "R1", "psi1"]
     assert len(data["equations"]) == 3 and all(e.startswith(r"\dot{") for e in data["equations"])
@@ -47,6 +49,15 @@ def test_text_report_explains_the_paper_law(desync_problem):
     assert "dR0/dt = " in text and "dpsi1/dt = " in text
     assert "prediction" in text and "qualitative" in text  # gain 26 ≫ ω: averaging out of its depth
     assert result.to_json()["simplified"].endswith("*xdot0")
+    (warning,) = result.to_json()["warnings"]  # the JSON says what the text says
+    assert "g_v = -26.0" in warning and "qualitative" in warning
+
+
+def test_validity_is_judged_on_the_predicted_orbit(sync_problem):
+    """cos ẋ1 has no gradient at the origin but a second-order effect; the warning says so."""
+    (warning,) = analyze(sync_problem, law(sync_problem, "cos(xdot1)")).warnings
+    assert "second order" in warning and "harmonic-balance" in warning
+    assert analyze(sync_problem, law(sync_problem, "-k*xdot0", k=0.03)).warnings == ()
 
 
 def test_numerically_averaged_law_has_no_equations_but_equilibria(sync_problem):
