@@ -416,7 +416,7 @@ class FastEvaluator:
         if flag_quenching:
             (reference,) = self._run([compile_program(UNCONTROLLED, self._positions, self._state_size)])
             if reference[0] == kernel.SUCCESS:
-                self._uncontrolled = reference[3]
+                self._uncontrolled = reference[4]
             else:
                 logger.warning("the uncontrolled system fails (%s): no quenching flags", STATUS_BY_CODE[reference[0]])
 

@@ -23,7 +23,7 @@ from crystalbox import (
     parse_infix,
 )
 from crystalbox.corpus import DESYNC_TABLE, SYNC_TABLE_LAWS, random_laws
-from crystalbox.evaluation import with_measure
+from crystalbox.evaluation import uncontrolled_amplitudes, with_measure
 from crystalbox.expression import law_function
 from crystalbox.primitives import FUNCTIONS
 from workers import kernel
@@ -102,6 +102,19 @@ def test_kernel_reproduces_the_desync_table(desync_fast, desync_config):
         assert result.costs[0] == pytest.approx(expected, abs=0.002), formula
     best = desync_fast.evaluate(parse_infix("-xdot0*exp(exp(k) + cos(k))", desync_config.problem.primitives))
     assert "quenched:0" in best.flags
+
+
+def test_quenching_is_judged_against_the_uncontrolled_amplitude(desync_fast, desync_config):
+    """The yardstick is the free oscillation's amplitude (≈ 2/√β = 2), as the reference has it, not its Ω."""
+    problem = desync_config.problem
+    np.testing.assert_allclose(desync_fast.uncontrolled_amplitude, uncontrolled_amplitudes(problem), rtol=1e-3)
+    # −0.0999·ẋ0 on the uncoupled pair leaves oscillator 0 at an amplitude between 0.05·Ω0 (the old
+    # yardstick) and 0.05·2: quenched by the measure's definition.
+    uncoupled = replace(problem, network=replace(problem.network, c2=0.0))
+    law = parse_infix("-k*xdot0", problem.primitives, {"k": 0.0999})
+    fast, reference = FastEvaluator(uncoupled).evaluate(law), evaluate(uncoupled, law)
+    assert 0.05 * problem.network.omega[0] < fast.amplitude[0] < 0.1
+    assert "quenched:0" in fast.flags and "quenched:0" in reference.flags
 
 
 @pytest.mark.parametrize(("omega", "alpha", "beta"), [(1.0, 0.1, 4.0), (math.log(4), 0.1, 1.0)])
