@@ -253,8 +253,8 @@ class FloquetResult:
         }
 
 
-class _Blowup(Exception):
-    """Raised inside a right-hand side when the law or the state leaves the floats."""
+class Blowup(Exception):
+    """Raised by :class:`ClosedLoop` methods when the law or the state leaves the floats."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -262,7 +262,7 @@ class ClosedLoop:
     """The controlled network's vector field and its Jacobian, ready for integration.
 
     Build it with :func:`closed_loop`. Methods take the state ``(x, ẋ)`` of length 2N
-    and raise the private ``_Blowup`` where the law or the state leaves the floats.
+    and raise the private ``Blowup`` where the law or the state leaves the floats.
 
     Parameters
     ----------
@@ -295,15 +295,15 @@ class ClosedLoop:
         try:
             u = self.control_function(state.tolist())
         except (OverflowError, ValueError):
-            raise _Blowup from None
+            raise Blowup from None
         if not math.isfinite(u):
-            raise _Blowup
+            raise Blowup
         return u
 
     def rhs(self, state: np.ndarray) -> np.ndarray:
         """``f(y)``: the time derivative of the state."""
         if not np.all(np.isfinite(state)):
-            raise _Blowup
+            raise Blowup
         return vector_field(state, self.control(state), self.coefficients)
 
     def control_gradient(self, state: np.ndarray) -> np.ndarray:
@@ -314,7 +314,7 @@ class ClosedLoop:
             for slot, value in zip(self.gradient_slots, outputs, strict=True):
                 gradient[slot] += float(value)
         if not np.all(np.isfinite(gradient)):
-            raise _Blowup
+            raise Blowup
         return gradient
 
     def jacobian(self, state: np.ndarray) -> np.ndarray:
@@ -385,16 +385,27 @@ def _solve(fun, span, y0, *, rtol, atol, limit, events=(), **options):
     bound = _bound_event(limit)
     try:
         # Overflow is the candidate's doing: it shows up as a non-finite state, which the
-        # right-hand side turns into _Blowup, not as a warning to the operator.
+        # right-hand side turns into Blowup, not as a warning to the operator.
         with np.errstate(over="ignore", invalid="ignore"):
             solution = solve_ivp(
                 fun, span, y0, method="DOP853", rtol=rtol, atol=atol, events=[bound, *events], **options
             )
-    except _Blowup:
+    except Blowup:
         return None
     if solution.status < 0 or solution.t_events[0].size or not np.all(np.isfinite(solution.y)):
         return None
     return solution
+
+
+def flow(loop: ClosedLoop, start: np.ndarray, time: float, *, rtol: float, atol: float, limit: float,
+         samples: int | None = None):
+    """The orbit from ``start`` over ``time`` (DOP853, ``|state| > limit`` a terminal event).
+
+    Returns scipy's solution (at ``samples`` equally spaced times when given), or None
+    where the integration failed, hit the bound or the law left the floats.
+    """
+    times = None if samples is None else np.linspace(0.0, time, samples)
+    return _solve(_autonomous(loop), (0.0, time), start, rtol=rtol, atol=atol, limit=limit, t_eval=times)
 
 
 def flow_with_monodromy(
@@ -589,7 +600,8 @@ def floquet(
     # 3. Shooting with the phase condition ẋ_s(0) = 0.
     y0 = last.copy()
     y0[n + section] = 0.0
-    shot = _shoot(loop, y0, float(times[-1] - times[-2]), section, settings)
+    shot = _shoot(loop, y0, float(times[-1] - times[-2]), section, settings,
+                  longest=settings.max_return_time * typical_period)
     if isinstance(shot, _Failure):
         if shot.diverged:
             status = FloquetStatus.DIVERGED
@@ -617,12 +629,21 @@ class _Failure:
     diverged: bool = False
 
 
-def _shoot(loop: ClosedLoop, y0: np.ndarray, period: float, section: int, settings: FloquetSettings):
-    """Newton's method on the bordered shooting system; the converged orbit or a _Failure."""
+def _shoot(loop: ClosedLoop, y0: np.ndarray, period: float, section: int, settings: FloquetSettings, *,
+           longest: float):
+    """Newton's method on the bordered shooting system; the converged orbit or a _Failure.
+
+    A Newton step to a period beyond ``longest`` (the longest return time allowed), or to a
+    start farther than half the orbit's size from the first guess, is a failure: Newton is
+    then diverging, and integrating where it leads (a long period, a large and stiff
+    oscillation) could take as long as it likes.
+    """
     n = loop.size
     border = np.zeros(2 * n)
     border[n + section] = 1.0
     residual = math.nan
+    guess = y0.copy()
+    reach = 0.5 * max(1.0, float(np.max(np.abs(guess))))
     for iteration in range(1, settings.max_iterations + 1):
         flowed = flow_with_monodromy(loop, y0, period, settings)
         if flowed is None:
@@ -639,12 +660,14 @@ def _shoot(loop: ClosedLoop, y0: np.ndarray, period: float, section: int, settin
             step = np.linalg.solve(system, -np.concatenate((mismatch, [y0[n + section]])))
         except np.linalg.LinAlgError:
             return _Failure("singular shooting matrix", residual, iteration)
-        except _Blowup:
+        except Blowup:
             return _Failure("the vector field left the floats during shooting", residual, iteration, diverged=True)
         y0 = y0 + step[:-1]
         period = period + float(step[-1])
-        if not (np.all(np.isfinite(y0)) and math.isfinite(period) and period > 0):
-            return _Failure(f"Newton left the admissible region (period {period:.4g})", residual, iteration)
+        if not (np.all(np.isfinite(y0)) and math.isfinite(period) and 0 < period <= longest
+                and float(np.max(np.abs(y0 - guess))) <= reach):
+            return _Failure(f"Newton left the admissible region (period {period:.4g}, start moved by "
+                            f"{float(np.max(np.abs(y0 - guess))):.3g})", residual, iteration)
     return _Failure(f"shooting residual {residual:.3g} after {settings.max_iterations} iterations", residual,
                     settings.max_iterations)
 

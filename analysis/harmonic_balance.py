@@ -63,12 +63,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from crystalbox import ConfigError, ControlLaw, Problem
+from crystalbox import ControlLaw, Problem
 from crystalbox.expression import law_function, law_series
 from crystalbox.model import sensor_readout, sensor_weights, vector_field, vector_field_coefficients
 from crystalbox.records import json_number
 
-from .parameters import DETUNING, GAIN, apply_parameter, parameter_names
+from .parameters import apply_parameter, nominal_value
 
 
 class HarmonicBalanceStatus(enum.Enum):
@@ -781,27 +781,6 @@ class HarmonicBranch:
         }
 
 
-def parameter_value(problem: Problem, law: ControlLaw, name: str) -> float:
-    """The value of a continuation parameter for the problem and law as given.
-
-    Raises
-    ------
-    ConfigError
-        On a name :func:`analysis.parameters.parameter_names` does not list.
-    """
-    known = parameter_names(problem, law)
-    if name not in known:
-        raise ConfigError(f"cannot continue in {name!r}; this law and problem have: {', '.join(known)}")
-    network = problem.network
-    if name in law.constant_values:
-        return float(law.constant_values[name])
-    if name == GAIN:
-        return 1.0
-    if name == DETUNING:
-        return float(network.omega[1] - network.omega[0])
-    return float(network.c1 if name == "c1" else network.c2)
-
-
 @dataclass(frozen=True, slots=True, eq=False)
 class _Family:
     """The residual as a function of (coefficients, Ω, parameter) at fixed H, M and section."""
@@ -923,7 +902,7 @@ def continue_harmonic_balance(
         raise ValueError(f"bounds must be finite and increasing, got {bounds}")
     if direction not in (-1, 1):
         raise ValueError(f"direction must be -1 or +1, got {direction}")
-    value = parameter_value(problem, law, parameter) if start_value is None else float(start_value)
+    value = nominal_value(problem, law, parameter) if start_value is None else float(start_value)
     if not lower <= value <= upper:
         raise ValueError(f"start value {parameter} = {value} lies outside the bounds ({lower}, {upper})")
     first_problem, first_law = apply_parameter(problem, law, parameter, value)

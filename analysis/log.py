@@ -29,6 +29,7 @@ TOPIC = "/analysis"
 
 _LAW = {"type": "object", "required": ["tree", "infix"],
         "properties": {"tree": TREE, "infix": {"type": "string"}}}
+NUMBER_OR_NULL = {**NUMBER_SCHEMA, "type": ["number", "string", "null"]}
 _COMPLEX = {"type": "array", "items": NUMBER_SCHEMA, "minItems": 2, "maxItems": 2, "description": "[real, imaginary]"}
 # analysis.branches.ContinuationResult.to_json(): the keys the continuation engine fixes as a contract.
 _CONTINUATION = {
@@ -46,6 +47,7 @@ _CONTINUATION = {
         "special_points": {"type": "array", "items": {
             "type": "object", "required": ["kind", "param", "state", "located"],
             "properties": {"kind": {"enum": ["fold", "hopf", "branch", "endpoint"]}, "param": NUMBER_SCHEMA,
+                           "lyapunov": NUMBER_OR_NULL, "criticality": {"enum": ["super", "sub", "degenerate", None]},
                            "state": NUMBERS, "located": {"type": "boolean"}, "bracket": NUMBERS,
                            "residual": NUMBER_SCHEMA, "branch": {"type": "integer"}, "meaning": {"type": "string"},
                            "end_reason": {"type": ["string", "null"]}, "engine": {"type": "string"}}}},
@@ -83,9 +85,28 @@ SCHEMA: Mapping[str, Any] = {
         "curves": {"type": "array", "items": {"type": "object",
                                               "description": "analysis.branches.Curve.to_json()"}},
         "critical_values": {"type": "array", "items": {
-            "type": "object", "required": ["parameter", "value", "meaning"],
-            "properties": {"parameter": {"type": "string"}, "value": NUMBER_SCHEMA, "meaning": {"type": "string"},
-                           "kind": {"type": "string"}, "located": {"type": "boolean"}}}},
+            "type": "object", "required": ["parameter", "predicted", "full_system", "below", "above", "method"],
+            "description": "analysis.parameter_study.ThresholdEntry.to_json(): an edge of a region, predicted and "
+                           "located on the full system",
+            "properties": {"parameter": {"type": "string"}, "predicted": NUMBER_SCHEMA,
+                           "full_system": NUMBER_SCHEMA, "below": {"type": "string"}, "above": {"type": "string"},
+                           "method": {"type": "string"}, "kind": {"type": "string"}, "located": {"type": "boolean"},
+                           "averaging_error": NUMBER_SCHEMA, "status": {"type": ["string", "null"]},
+                           "search": {"type": ["object", "null"]}}}},
+        "regions": {"type": "array", "items": {
+            "type": "object", "required": ["parameter", "regions"],
+            "properties": {"parameter": {"type": "string"}, "regions": {"type": "array", "items": {
+                "type": "object", "required": ["from", "to", "regime"],
+                "properties": {"from": NUMBER_SCHEMA, "to": NUMBER_SCHEMA,
+                               "regime": {"enum": ["phase_locked", "libration", "drifting", "quenched"]},
+                               "attractors": {"type": "array", "items": {"type": "string"}}}}}}}},
+        "cycles": {"type": "array", "items": {"type": "object",
+                                              "description": "analysis.cycles.CycleBranch.to_json()"}},
+        "harmonic_balance": {"type": ["object", "null"],
+                             "properties": {"convergence": {"type": "array", "items": {"type": "object"}},
+                                            "branch": {"type": ["object", "null"]}}},
+        "warnings": {"type": "array", "items": {"type": "string"}},
+        "notes": {"type": "array", "items": {"type": "string"}},
         "floquet": {"type": ["object", "null"], "required": ["verdict"],
                     "properties": {"verdict": {"type": "string"},
                                    "multipliers": {"type": "array", "items": _COMPLEX},

@@ -231,6 +231,40 @@ def apply_parameter(problem: Problem, law: ControlLaw, name: str, value: float) 
     raise ConfigError(f"cannot set {name!r}")  # unreachable: parameter_names lists every case above
 
 
+def nominal_value(problem: Problem, law: ControlLaw, name: str) -> float:
+    """The value of a parameter for the problem and law as given: the one :func:`apply_parameter` moves from.
+
+    A law constant's value, γ = 1 for the added gain, the coupling, the detuning ω1 − ω0.
+
+    Raises
+    ------
+    ConfigError
+        On a name :func:`parameter_names` does not list.
+    """
+    known = parameter_names(problem, law)
+    if name not in known:
+        raise ConfigError(f"cannot continue in {name!r}; this law and problem have: {', '.join(known)}")
+    network = problem.network
+    if name in law.constant_values:
+        return float(law.constant_values[name])
+    if name == GAIN:
+        return 1.0
+    if name == DETUNING:
+        return float(network.omega[1] - network.omega[0])
+    return float(getattr(network, _COUPLINGS[name]))
+
+
+def moved_to(problem: Problem, law: ControlLaw, name: str, value: float) -> tuple[Problem, ControlLaw]:
+    """The problem and law whose :func:`nominal_value` of ``name`` is ``value`` (to start a continuation there).
+
+    As :func:`apply_parameter`, except that the added gain becomes the law constant
+    ``gamma`` (so that it is still a parameter of the result, with that value).
+    """
+    if name == GAIN and GAIN not in law.constant_values:
+        return problem, gain_law(law).with_constants({GAIN: float(value)})
+    return apply_parameter(problem, law, name, value)
+
+
 def overridden(fixed: Mapping[str, float], parameter: ContinuationParameter, value: float) -> dict[str, float]:
     """``fixed`` with the parameter's system values at ``value`` on top."""
     return {**fixed, **parameter.overrides(value)}

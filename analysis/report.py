@@ -79,6 +79,7 @@ def _interval_text(intervals: Sequence[tuple[float, float]], name: str) -> str:
 #: A figure's file name: a plain name in the report directory (what a section may link).
 FIGURE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}\.png")
 _MAX_SECTION_LINES = 10_000
+_SUMMARY_COLUMNS = 5
 _MAX_LINE = 100_000
 
 
@@ -93,13 +94,14 @@ class ReportSection:
     figures
         File names (:data:`FIGURE_NAME`) of the PNG files it links, in the report directory.
     summary
-        For a law, its row of the front's summary table (index, law, critical values,
-        Floquet verdict); None for a section of the front (the Arnold tongue).
+        For a law, its row of the front's summary table (index, law, regime at the nominal
+        parameters, critical values predicted and on the full system, Floquet verdict);
+        None for a section of the front (the Arnold tongue).
     """
 
     lines: tuple[str, ...]
     figures: tuple[str, ...] = ()
-    summary: tuple[str, str, str, str] | None = None
+    summary: tuple[str, str, str, str, str] | None = None
 
     def to_json(self) -> dict:
         return {"lines": list(self.lines), "figures": list(self.figures),
@@ -124,9 +126,9 @@ class ReportSection:
         if not isinstance(figures, list) or len(figures) > 100 or not all(
                 isinstance(name, str) and FIGURE_NAME.fullmatch(name) for name in figures):
             raise ValueError("a report section's figures are plain .png file names")
-        if summary is not None and (not isinstance(summary, list) or len(summary) != 4 or not all(
+        if summary is not None and (not isinstance(summary, list) or len(summary) != _SUMMARY_COLUMNS or not all(
                 isinstance(cell, str) and len(cell) <= _MAX_LINE for cell in summary)):
-            raise ValueError("a report section's summary is four strings")
+            raise ValueError(f"a report section's summary is {_SUMMARY_COLUMNS} strings")
         return cls(lines=tuple(lines), figures=tuple(figures), summary=None if summary is None else tuple(summary))
 
 
@@ -245,22 +247,10 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
             lines.append(f"- {_interval_text(stable_intervals(result), label)} "
                          f"(range studied [{result.bounds[0]:.4g}, {result.bounds[1]:.4g}]).")
     lines.append("")
-    if study.critical:
-        lines += ["Critical values (where a stable locked state appears or disappears):", "",
-                  "| parameter | value | kind | located | meaning | direct simulation |", "|---|---|---|---|---|---|"]
-        for point in study.critical:
-            check = point.confirmation
-            verdict = "not run" if check is None else check.sentence
-            if check is not None and not check.confirmed and point.point.kind == "hopf":
-                verdict += (" At a Hopf point the averaged state turns into an oscillation (a torus of the full "
-                            "system) whose frequencies can stay locked on average, so |ΔΩ| need not change there; "
-                            "the Floquet multipliers below are the sharper test.")
-            label = "c" if point.parameter in ("c", "c2") else point.parameter
-            lines.append(f"| {label} | {point.value:.8g} | {point.point.kind} | {'yes' if point.point.located else 'no'}"
-                         f" | {point.meaning} = {point.value:.6g} | {verdict} |")
-        lines.append("")
-    else:
-        lines += ["No parameter value in the ranges studied changes whether a stable locked state exists.", ""]
+    lines += _regime_lines(study)
+    lines += _critical_lines(study)
+    lines += _cycle_lines(study)
+    lines += _harmonic_lines(study)
     points = [p for r in (study.law_continuation, study.coupling_continuation) if r is not None
               for p in r.special_points]
     if points:
@@ -308,15 +298,99 @@ def _stage_table(study: LawStudy) -> list[str]:
     return lines
 
 
-def _summary(study: LawStudy) -> tuple[str, str, str, str]:
+def _label(parameter: str) -> str:
+    return "c" if parameter in ("c", "c2") else parameter
+
+
+def _full_value(entry) -> str:
+    """The full system's value of a critical value, or why there is none, for a table cell."""
+    if math.isfinite(entry.full_system):
+        return f"{entry.full_system:.6g}"
+    if entry.search is not None:
+        return f"not found ({entry.search.status})"
+    return "—"
+
+
+def _critical_lines(study: LawStudy) -> list[str]:
+    if not study.critical:
+        return ["No parameter value in the ranges studied changes the regime.", ""]
+    lines = ["Critical values: each edge of a region, predicted by the averaged system (or harmonic balance) "
+             "and located on the full system by direct simulations (averaging predicts, the full system "
+             "decides):", "",
+             "| parameter | predicted | what | below → above (predicted) | full system | averaging error | method |",
+             "|---|---|---|---|---|---|---|"]
+    for entry in study.critical:
+        error = entry.full_system - entry.predicted
+        relative = f"{error:+.4g} ({100 * error / abs(entry.predicted):+.2f} %)" if (
+            math.isfinite(error) and entry.predicted) else "—"
+        seen = ""
+        if entry.search is not None and entry.search.below is not None:
+            seen = f" (full system: {entry.search.below} → {entry.search.above})"
+        lines.append(f"| {_label(entry.parameter)} | {entry.predicted:.8g} | {entry.edge.kind} | "
+                     f"{entry.edge.below} → {entry.edge.above} | {_full_value(entry)}{seen} | {relative} | "
+                     f"{entry.method} |")
+    return lines + [""]
+
+
+def _regime_lines(study: LawStudy) -> list[str]:
+    lines = []
+    for regimes in study.regimes:
+        lines += [f"Regimes of the averaged system against {_label(regimes.parameter)} (from all attractors: "
+                  "phase-locked equilibria, libration and rotation cycles, the trivial state):", "",
+                  "| from | to | regime | attractors |", "|---|---|---|---|"]
+        for region in regimes.regions:
+            lines.append(f"| {region.low:.6g} | {region.high:.6g} | **{region.regime}** | "
+                         f"{', '.join(str(a) for a in region.attractors)} |")
+        lines.append("")
+    return lines
+
+
+def _cycle_lines(study: LawStudy) -> list[str]:
+    lines = []
+    for family in study.cycles:
+        for cycle in family.cycles:
+            lines.append(f"- limit cycle of the averaged system from the Hopf point {_label(cycle.parameter)} = "
+                         f"{cycle.hopf_value:.6g} ({len(cycle.points)} cycles, frame of oscillator "
+                         f"{cycle.reference}): {cycle.message}")
+            for point in cycle.special_points:
+                lines.append(f"  - {point.kind} at {_label(cycle.parameter)} = {point.value:.8g}"
+                             f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+        for failure in family.failures:
+            lines.append(f"- {failure}")
+    return lines + ([""] if lines else [])
+
+
+def _harmonic_lines(study: LawStudy) -> list[str]:
+    harmonic = study.harmonic_balance
+    if harmonic is None:
+        return []
+    lines = ["Harmonic balance of the full system's locked orbit (the frequency's convergence in the number "
+             "of harmonics H):", "", "| H | status | Ω | first-harmonic amplitudes |", "|---|---|---|---|"]
+    for result in harmonic.convergence:
+        amplitudes = ", ".join(f"{a:.5g}" for a in result.first_harmonic_amplitudes)
+        lines.append(f"| {result.harmonics} | {result.status.code} | {result.frequency:.8g} | {amplitudes} |")
+    branch = harmonic.branch
+    if branch is not None:
+        fold = "no fold" if branch.threshold is None else f"a fold at {branch.parameter} = {branch.threshold:.6g}"
+        lines += ["", f"- continued in {branch.parameter} with H = {branch.harmonics}: {fold} (the locked orbit "
+                  f"exists on the nominal side only; harmonic balance does not decide stability): {branch.message}"]
+    return lines + [""]
+
+
+def _summary(study: LawStudy) -> tuple[str, str, str, str, str]:
     values = "; ".join(
-        f"{'c' if p.parameter in ('c', 'c2') else p.parameter}* = {p.value:.4g}"
-        f"{'' if p.confirmation is None else (' ✓' if p.confirmation.confirmed else ' ✗')}"
+        f"{_label(p.parameter)}* = {p.predicted:.4g}"
+        + (f" → {p.full_system:.4g}" if math.isfinite(p.full_system) else (" ✗" if p.search is not None else ""))
         for p in study.critical
     ) or "none"
+    regime = "—"
+    for regimes in study.regimes:
+        if regimes.parameter == study.law_parameter:
+            here = regimes.regime_at(study.nominal.get(study.law_parameter, math.nan))
+            regime = "—" if here is None else str(here)
     verdict = "—" if study.floquet is None else (
         study.floquet.stability.value if study.floquet.converged else study.floquet.status.code)
-    return (str(study.index), f"`{study.infix}`", values, verdict)
+    return (str(study.index), f"`{study.infix}`", regime, values, verdict)
 
 
 def law_section(study: LawStudy, directory: str | Path) -> ReportSection:
@@ -332,7 +406,7 @@ def refused_section(index: int, reason: str) -> ReportSection:
     """The section of a law the analysis did not take (beyond the service's limits, or its deadline): why."""
     reason = printable(reason).replace("|", "\\|")
     return ReportSection(lines=(f"## Law {index}: not analysed", "", f"{reason}", ""),
-                         summary=(str(index), "(not analysed)", "—", "—"))
+                         summary=(str(index), "(not analysed)", "—", "—", "—"))
 
 
 def tongue_section(tongue: ArnoldTongue, directory: str | Path) -> ReportSection:
@@ -393,16 +467,18 @@ def assemble_report(
         "",
         "Each law is simplified, averaged (Krylov–Bogoliubov, first order), and the stationary states of the "
         "averaged amplitude/phase system are continued (pseudo-arclength) in the law's parameter and in the "
-        "coupling; folds, Hopf and branch points are located on the augmented systems; critical values are "
-        "checked by simulating the full system just below and just above them.",
+        "coupling; folds, Hopf and branch points are located on the augmented systems, the cycles born at Hopf "
+        "points are continued, and the regime (phase-locked, libration, drifting, quenched) is decided from all "
+        "attractors; each edge of a region is then located on the full system by direct simulations.",
         "",
-        "| # | law | critical values | Floquet |",
-        "|---|---|---|---|",
+        "| # | law | regime (averaged, nominal) | critical values: predicted → full system | Floquet |",
+        "|---|---|---|---|---|",
     ]
     for section in laws:
         if section.summary is not None:
             lines.append("| " + " | ".join(section.summary) + " |")
-    lines += ["", "(✓ confirmed, ✗ not confirmed by direct simulation)", ""]
+    lines += ["", "(predicted: the averaged system, or harmonic balance where averaging does not see the law; → the "
+              "value where direct simulations of the full system change regime; ✗ none found next to it)", ""]
     written: list[Path] = []
     for section in (*front, *laws):
         lines += section.lines
@@ -459,6 +535,14 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
             "simulation_status": comparison.simulation_status,
         }
     record["critical_values"] = [p.to_json() for p in study.critical]
+    record["regions"] = [{"parameter": m.parameter, "regions": m.to_json()} for m in study.regimes]
+    record["cycles"] = [cycle.to_json() for family in study.cycles for cycle in family.cycles]
+    harmonic = study.harmonic_balance
+    if harmonic is not None:
+        record["harmonic_balance"] = {"convergence": [r.to_json() for r in harmonic.convergence],
+                                      "branch": None if harmonic.branch is None else harmonic.branch.to_json()}
+    record["warnings"] = [] if analysis is None else list(analysis.warnings)
+    record["notes"] = list(study.notes) + [note for family in study.cycles for note in family.notes]
     if study.floquet is not None:
         f = study.floquet
         record["floquet"] = {

@@ -5,19 +5,26 @@ For every law of a front, :func:`study_law` runs, in order:
 1. simplification and classification (:func:`analysis.prepare_law`), then averaging;
 2. the equilibria of the averaged system and their stability at the nominal parameters;
 3. one-parameter continuation in the law's own constant (``k``), or in a gain ``γ`` on
-   the law (``u → γ u``) when it has none, and in the coupling ``c``;
-4. families: continuation in the law parameter at several fixed couplings and in the
+   the law (``u → γ u``) when it has none, and in the coupling ``c``; the first Lyapunov
+   coefficient of every Hopf point;
+4. the limit cycles of the averaged system born at the Hopf points, continued to where a
+   libration turns into a rotation or the period diverges (:mod:`analysis.cycles`), and
+   the regime over each range from all attractors (:mod:`analysis.regimes`);
+5. the harmonic balance of the full system's locked orbit, its convergence in the
+   number of harmonics, and — where first-order averaging does not see the law
+   parameter (cos ẋ1) — its continuation to the fold that predicts the critical value;
+6. families: continuation in the law parameter at several fixed couplings and in the
    coupling at several fixed law-parameter values (the paper's figures against k and c);
-5. two-parameter continuation of the located folds and Hopf points in the (c, law
+7. two-parameter continuation of the located folds and Hopf points in the (c, law
    parameter) plane, and contour data of the stable locked state on a grid;
-6. critical values: the parameter values where a stable locked state appears or
-   disappears, each confirmed by direct simulations of the full system just below and
-   just above it;
-7. the Floquet multipliers of the full system's periodic orbit at the nominal
+8. critical values: every edge of a region, predicted, and the full system's own value
+   located by direct simulations next to it (:mod:`analysis.thresholds`); the
+   difference is the averaging error;
+9. the Floquet multipliers of the full system's periodic orbit at the nominal
    parameters (an independent stability verdict);
-8. the Kuramoto order parameter r(t) of the controlled and the uncontrolled system.
+10. the Kuramoto order parameter r(t) of the controlled and the uncontrolled system.
 
-A network of more than a few oscillators gets, instead of 1–7, the closed-form averaged
+A network of more than a few oscillators gets, instead of 1–9, the closed-form averaged
 amplitude equations of a linear law and their predicted r against the simulated one.
 
 Simulations go through injected callables (the command passes the compiled kernel or the
@@ -49,20 +56,24 @@ from crystalbox.frequency import kuramoto_order_parameter
 from crystalbox.simulation import Trajectory
 
 from .analyze import Analysis, analyze
-from .branches import ContinuationResult, Curve, EndReason, PointKind, SpecialPoint
-from .confirmation import (
-    Confirmation,
-    ConfirmationSettings,
-    CriticalValue,
-    Observable,
-    confirm_critical_values,
-)
 from .arclength import ContinuationProblem, ContinuationSettings
+from .branches import ContinuationResult, Curve, PointKind
 from .continuation import Crystalbox
+from .cycles import CycleSettings
 from .engine import Engine, continue_equilibria
 from .floquet import FloquetResult, FloquetSettings, floquet
+from .harmonic_balance import (
+    HarmonicBalanceResult,
+    HarmonicBranch,
+    continue_harmonic_balance,
+    harmonic_convergence,
+)
 from .network import OrderParameterComparison, compare_order_parameter
-from .parameters import GAIN, apply_parameter, continuation_parameters
+from .orbits import OrbitSettings
+from .parameter_study import CycleFamily, ThresholdEntry, cycles_of, orbit_torus, regimes_of, thresholds_of
+from .parameters import GAIN, continuation_parameters
+from .regimes import Edge, Regime, RegimeMap, Region
+from .thresholds import ThresholdSettings
 from .symbolic import PreparedLaw, prepare_law
 from .two_parameter import ContourData, contour_data, curves_of
 
@@ -113,8 +124,21 @@ class StudySettings:
         Points per axis of the (c, law parameter) contour grid; 0 skips it.
     two_parameter
         Whether to continue folds and Hopf points in the (c, law parameter) plane.
-    confirmation
-        Offsets and threshold of the direct-simulation checks; None skips them.
+    cycles
+        Settings of the continuation of the cycles born at the Hopf points; None skips
+        them (the regimes then know the equilibria only).
+    thresholds
+        How the full system's own critical values are located by direct simulations next
+        to the predicted ones; None skips them.
+    orbits
+        How the full system's periodic orbit is continued to the Neimark–Sacker point of an
+        edge between a phase-locked state and a libration (both frequency-locked, so
+        direct simulations cannot tell them apart by |ΔΩ|); None leaves that edge without
+        a full-system value.
+    harmonics
+        Harmonics of the harmonic balance of the full system's locked orbit (its
+        convergence is shown for 1, 3, …, ``harmonics``); it predicts the critical value of
+        a law whose first-order average does not depend on the law parameter. 0 skips it.
     floquet
         Settings of the shooting; None skips it.
     symbolic_size_limit
@@ -134,7 +158,10 @@ class StudySettings:
     family_fractions: tuple[float, ...] = (0.5, 1.0, 1.5)
     grid: int = 11
     two_parameter: bool = True
-    confirmation: ConfirmationSettings | None = ConfirmationSettings()
+    cycles: CycleSettings | None = CycleSettings()
+    thresholds: ThresholdSettings | None = ThresholdSettings()
+    orbits: OrbitSettings | None = OrbitSettings()
+    harmonics: int = 7
     floquet: FloquetSettings | None = FloquetSettings()
     symbolic_size_limit: int = 4
 
@@ -145,47 +172,26 @@ class StudySettings:
             raise ValueError("coupling_span and coupling_floor must be > 0")
         if self.grid < 0 or self.grid == 1:
             raise ValueError(f"grid must be 0 (off) or >= 2 points per axis, got {self.grid}")
+        if self.harmonics < 0 or self.harmonics > 32:
+            raise ValueError(f"harmonics must be in 0..32 (0: no harmonic balance), got {self.harmonics}")
         if self.engine is None:
             object.__setattr__(self, "engine", Crystalbox(self.continuation))
         elif not isinstance(self.engine, Engine):
             raise ValueError(f"engine must have a name and run(problem, starts=...), got {self.engine!r}")
 
 
-@dataclass(frozen=True, slots=True, kw_only=True)
-class CriticalPoint:
-    """A parameter value where a stable locked state appears or disappears.
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class HarmonicStudy:
+    """The harmonic balance of the full system's locked orbit at the nominal parameters.
 
-    ``point`` is the special point of the continuation it comes from; ``locked_below``
-    tells on which side the averaged system predicts a stable locked state;
-    ``confirmation`` is the direct-simulation check (None when not run).
+    ``convergence`` holds the solutions for 1, 3, …, H harmonics (the frequency's
+    convergence in H); ``branch`` the continuation in the law parameter to the fold where
+    the locked orbit ceases to exist (run when first-order averaging cannot see the law
+    parameter), else None.
     """
 
-    parameter: str
-    point: SpecialPoint
-    locked_below: bool
-    sentence: str
-    meaning: str
-    observable: Observable
-    oscillators: tuple[int, ...] = ()
-    confirmation: Confirmation | None = None
-
-    @property
-    def value(self) -> float:
-        return self.point.value
-
-    def to_json(self) -> dict:
-        return {
-            "parameter": self.parameter,
-            "value": self.point.value,
-            "kind": str(self.point.kind),
-            "located": self.point.located,
-            "meaning": self.meaning,
-            "sentence": self.sentence,
-            "observable": str(self.observable),
-            "oscillators": list(self.oscillators),
-            "locked_below": self.locked_below,
-            "confirmation": None if self.confirmation is None else self.confirmation.to_json(),
-        }
+    convergence: tuple[HarmonicBalanceResult, ...]
+    branch: HarmonicBranch | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -235,7 +241,10 @@ class Stage(enum.StrEnum):
     COUPLING_FAMILY = "coupling_family"  # one per fixed law-parameter value
     CURVES = "curves"
     CONTOURS = "contours"
-    CONFIRMATION = "confirmation"
+    CYCLES = "cycles"  # the averaged system's cycles from its Hopf points
+    REGIMES = "regimes"  # locked, libration, drifting, quenched over each parameter's range
+    HARMONIC_BALANCE = "harmonic_balance"
+    THRESHOLDS = "thresholds"  # the full system's own critical values by direct simulations
     FLOQUET = "floquet"
     KURAMOTO = "kuramoto"
     ORDER_PARAMETER = "order_parameter"
@@ -312,8 +321,8 @@ class LawStudy:
 
     The values (``analysis``, ``law_continuation``, ...) are read off :attr:`stages`:
     None (or empty) where a stage failed, was skipped or was not requested.
-    ``critical`` holds the critical values, confirmed by direct simulation when the
-    confirmation stage succeeded.
+    ``critical`` holds one entry per edge of a region of every parameter: the predicted
+    value and, when the threshold stage ran, the full system's own.
     """
 
     index: int
@@ -321,7 +330,7 @@ class LawStudy:
     law_parameter: str | None
     nominal: dict[str, float]
     stages: tuple[StageResult, ...]
-    critical: tuple[CriticalPoint, ...] = ()
+    critical: tuple[ThresholdEntry, ...] = ()
     seconds: float = 0.0
 
     @property
@@ -365,6 +374,20 @@ class LawStudy:
     @property
     def contours(self) -> ContourData | None:
         return self._value(Stage.CONTOURS)
+
+    @property
+    def cycles(self) -> tuple[CycleFamily, ...]:
+        """The averaged cycles of each continued parameter."""
+        return tuple(self._value(Stage.CYCLES) or ())
+
+    @property
+    def regimes(self) -> tuple[RegimeMap, ...]:
+        """The regimes over each continued parameter's range."""
+        return tuple(self._value(Stage.REGIMES) or ())
+
+    @property
+    def harmonic_balance(self) -> HarmonicStudy | None:
+        return self._value(Stage.HARMONIC_BALANCE)
 
     @property
     def floquet(self) -> FloquetResult | None:
@@ -432,53 +455,6 @@ def locked_at(result: ContinuationResult, value: float) -> bool:
     return False
 
 
-def critical_points(result: ContinuationResult, *, zero: float = 1e-6) -> tuple[CriticalPoint, ...]:
-    """Special points across which the existence of a stable locked state changes.
-
-    A fold, Hopf or branch point, or a branch end at zero amplitude, is critical when the
-    averaged system has a stable locked state just on one side of it and none just on
-    the other ("just": a thousandth of the range, or less where special points crowd);
-    points between unstable branches, polar-coordinate artefacts and points on the range
-    bounds change nothing observable and are left out. A zero-amplitude end predicts that
-    the oscillators whose amplitude vanishes (below ``zero`` there) are quenched on the
-    side without the locked state; the others predict the loss (or onset) of
-    synchronisation.
-    """
-    low, high = result.bounds
-    width = high - low
-    size = sum(1 for name in result.state_names if name.startswith("R"))
-    points = [p for p in result.special_points
-              if p.kind is not PointKind.ENDPOINT or p.end_reason is EndReason.ZERO_AMPLITUDE]
-    found: list[CriticalPoint] = []
-    for point in points:
-        gaps = [abs(other.value - point.value) for other in points if other is not point]
-        gaps = [g for g in gaps if g > 1e-9 * width]
-        eps = min([1e-3 * width] + [0.5 * g for g in gaps])
-        if point.value - eps < low or point.value + eps > high:
-            continue
-        below = locked_at(result, point.value - eps)
-        above = locked_at(result, point.value + eps)
-        if below == above or any(abs(c.value - point.value) <= eps for c in found):
-            continue
-        name = "c" if result.parameter in ("c", "c2") else result.parameter
-        vanishing = tuple(j for j in range(size) if abs(point.state[j]) <= zero)
-        if point.kind is PointKind.ENDPOINT and vanishing:
-            side = "above" if below else "below"
-            who = ", ".join(str(j) for j in vanishing)
-            observable, oscillators = Observable.QUENCHED, vanishing
-            meaning = f"oscillator{'s' if len(vanishing) > 1 else ''} {who} quenched {side} {name}*"
-        else:
-            observable, oscillators = Observable.SYNCHRONISED, ()
-            meaning = f"synchronisation {'is lost' if below else 'sets in'} at {name}*"
-        sentence = (
-            f"{meaning} = {point.value:.6g} ({point.kind}{'' if point.located else ', bracketed only'}; "
-            f"a stable locked state exists {'below' if below else 'above'} it): {point.meaning}"
-        )
-        found.append(CriticalPoint(parameter=result.parameter, point=point, locked_below=below, sentence=sentence,
-                                   meaning=meaning, observable=observable, oscillators=oscillators))
-    return tuple(found)
-
-
 def _kuramoto(problem: Problem, law: ControlLaw, trajectory: TrajectoryFunction) -> KuramotoTrace:
     """r(t) of both simulations; raises :class:`SimulationError` (a FAILED stage) when one stopped early."""
     controlled = trajectory(problem, law)
@@ -526,7 +502,7 @@ def study_law(
     index
         The law's position on its front (for reports).
     evaluator
-        Runs the confirmations' simulations (:class:`crystalbox.evaluator.Evaluator`); None skips them.
+        Runs the threshold searches' simulations (:class:`crystalbox.evaluator.Evaluator`); None skips them.
     trajectory
         Simulates one law for the Kuramoto traces; None skips them.
     progress
@@ -572,7 +548,7 @@ def study_law(
         if stage_finished is not None:
             stage_finished(stages[-1])
 
-    def done(critical: Sequence[CriticalPoint] = ()) -> LawStudy:
+    def done(critical: Sequence[ThresholdEntry] = ()) -> LawStudy:
         return LawStudy(index=index, law=law, law_parameter=parameter, nominal=nominal, stages=tuple(stages),
                         critical=tuple(critical), seconds=time.perf_counter() - started)
 
@@ -627,10 +603,38 @@ def study_law(
                                 f"continuation in c over [{coupling_bounds[0]:.4g}, {coupling_bounds[1]:.4g}]",
                                 lambda: run(coupling, coupling_bounds)).value
 
-    critical: list[CriticalPoint] = []
-    for continued_result in (law_result, coupling_result):
-        if continued_result is not None:
-            critical.extend(critical_points(continued_result))
+    continued = [(p, bounds, result) for p, bounds, result in ((law_parameter, law_bounds, law_result),
+                                                               (coupling, coupling_bounds, coupling_result))
+                 if result is not None]
+
+    def polar(parameter_object, bounds) -> ContinuationProblem:
+        return ContinuationProblem(system=system, parameter=parameter_object, bounds=bounds)
+
+    families: tuple[CycleFamily, ...] = ()
+    if settings.cycles is not None and continued:
+        families = stage(Stage.CYCLES, "limit cycles of the averaged system born at its Hopf points",
+                         lambda: tuple(cycles_of(problem, law, polar(p, bounds), result, settings.cycles)
+                                       for p, bounds, result in continued)).value or ()
+    cycles_by_parameter = {family.parameter: family.cycles for family in families}
+    maps: list[RegimeMap] = []
+    if continued:
+        maps += stage(Stage.REGIMES, "regimes from all attractors (phase-locked, libration, drifting, quenched)",
+                      lambda: tuple(regimes_of(problem, polar(p, bounds), result,
+                                               cycles_by_parameter.get(result.parameter, ()))
+                                    for p, bounds, result in continued)).value or ()
+
+    if settings.harmonics and problem.network.size >= 2:
+        # The cheap step between averaging and the full orbit; it predicts the critical
+        # value where first-order averaging cannot see the law parameter (cos ẋ1).
+        blind = law_result is None and law_parameter is None
+        title = (f"harmonic balance of the locked orbit (1 to {settings.harmonics} harmonics)"
+                 + (f" and its continuation in {parameter}" if blind else ""))
+        balanced = stage(Stage.HARMONIC_BALANCE, title,
+                         lambda: _harmonic_study(problem, law, parameter, law_bounds, settings.harmonics, blind))
+        if balanced.ok and balanced.value.branch is not None:
+            harmonic_map = _harmonic_regimes(parameter, law_bounds, balanced.value.branch)
+            if harmonic_map is not None:
+                maps.append(harmonic_map)
 
     if coupling is not None and law_parameter is not None:
         coupling_symbol = coupling.symbols[0]
@@ -638,7 +642,8 @@ def study_law(
             c_value = fraction * c0 if c0 else fraction * settings.coupling_floor / 2
             stage(Stage.LAW_FAMILY, f"continuation in {parameter} at c = {c_value:.4g}",
                   lambda c_value=c_value: (c_value, run(law_parameter, zoom, {coupling_symbol: c_value})))
-        first = next((c.value for c in critical if c.parameter == law_parameter.name), None)
+        first = next((edge.value for m in maps if m.parameter == law_parameter.name for edge in m.edges
+                      if edge.value != 0), None)
         scale = abs(first) if first else abs(law_parameter.value)
         sign = -1.0 if law_parameter.value < 0 else 1.0
         for fraction in settings.family_fractions:
@@ -649,21 +654,27 @@ def study_law(
 
     if coupling is not None and law_result is not None:
         if settings.two_parameter:
-            one = ContinuationProblem(system=system, parameter=law_parameter, bounds=zoom)
             stage(Stage.CURVES, f"two-parameter continuation of the folds and Hopf points in (c, {parameter})",
-                  lambda: curves_of(one, [p for p in law_result.special_points if zoom[0] <= p.value <= zoom[1]],
-                                    coupling, coupling_bounds, settings.continuation))
+                  lambda: _curves(system, law_parameter, zoom, law_result, coupling, coupling_bounds,
+                                  coupling_result, settings.continuation))
         if settings.grid:
             stage(Stage.CONTOURS, f"contours over the (c, {parameter}) plane",
                   lambda: contour_data(problem, law, (COUPLING, np.linspace(*coupling_bounds, settings.grid)),
                                        (parameter, np.linspace(*zoom, settings.grid)), settings.continuation,
                                        engine=settings.engine))
 
-    if evaluator is not None and settings.confirmation is not None and critical:
-        confirmed = stage(Stage.CONFIRMATION, f"direct simulations around {len(critical)} critical value(s)",
-                          lambda: _confirm(problem, law, critical, evaluator, settings.confirmation))
-        if confirmed.ok:
-            critical = confirmed.value
+    critical: tuple[ThresholdEntry, ...] = tuple(
+        entry for m in maps for entry in thresholds_of(problem, law, m, None))
+    if evaluator is not None and settings.thresholds is not None and any(m.edges for m in maps):
+        located = stage(Stage.THRESHOLDS,
+                        f"the full system's own values of {sum(len(m.edges) for m in maps)} critical value(s) "
+                        "by direct simulations",
+                        lambda: tuple(entry for m in maps
+                                      for entry in thresholds_of(problem, law, m, evaluator, settings.thresholds,
+                                                                 torus=None if settings.orbits is None else
+                                                                 orbit_torus(problem, law, m, settings.orbits))))
+        if located.ok:
+            critical = located.value
 
     if settings.floquet is not None:
         stage(Stage.FLOQUET, "Floquet multipliers of the full system by shooting",
@@ -672,6 +683,69 @@ def study_law(
         stage(Stage.KURAMOTO, "Kuramoto order parameter, controlled and uncontrolled",
               lambda: _kuramoto(problem, law, trajectory))
     return done(critical)
+
+
+def _harmonic_study(problem: Problem, law: ControlLaw, parameter: str, bounds: tuple[float, float], harmonics: int,
+                    continue_it: bool) -> HarmonicStudy:
+    """Harmonic balance at 1, 3, …, ``harmonics``; continued in ``parameter`` (downwards from the nominal) if asked."""
+    orders = tuple(range(1, harmonics + 1, 2)) if harmonics % 2 else tuple(range(1, harmonics, 2)) + (harmonics,)
+    convergence = harmonic_convergence(problem, law, orders)
+    if not continue_it or not convergence[-1].converged:
+        return HarmonicStudy(convergence=convergence)
+    branch = continue_harmonic_balance(problem, law, parameter, bounds, convergence[-1].harmonics,
+                                       start=convergence[-1])
+    return HarmonicStudy(convergence=convergence, branch=branch)
+
+
+def _harmonic_regimes(parameter: str, bounds: tuple[float, float], branch: HarmonicBranch) -> RegimeMap | None:
+    """The regimes harmonic balance predicts: locked on the branch's side of its first fold, drifting beyond.
+
+    Harmonic balance does not decide stability, so the prediction is that of the locked
+    orbit's existence; the threshold stage checks it on the full system.
+    """
+    fold = branch.threshold
+    if fold is None or not bounds[0] < fold < bounds[1]:
+        return None
+    locked_above = float(branch.values[0]) > fold
+    below, above = (Regime.DRIFTING, Regime.PHASE_LOCKED) if locked_above else (Regime.PHASE_LOCKED, Regime.DRIFTING)
+    edge = Edge(value=fold, below=below, above=above, point=None, located=True, cause="harmonic_balance_fold")
+    regions = (Region(low=bounds[0], high=fold, regime=below, attractors=(below,)),
+               Region(low=fold, high=bounds[1], regime=above, attractors=(above,)))
+    return RegimeMap(parameter=parameter, bounds=bounds, regions=regions, edges=(edge,))
+
+
+def _curves(system, law_parameter, zoom, law_result: ContinuationResult, coupling, coupling_bounds,
+            coupling_result: ContinuationResult | None, settings: ContinuationSettings) -> tuple[Curve, ...]:
+    """Fold and Hopf curves in the (c, law parameter) plane from the points of both continuations.
+
+    A point of the continuation in c that lies on a curve already traced (within a
+    thousandth of the plane) adds nothing; the others seed curves of their own, so that a
+    fold met only at another coupling is drawn too.
+    """
+    one = ContinuationProblem(system=system, parameter=law_parameter, bounds=zoom)
+    curves = list(curves_of(one, [p for p in law_result.special_points if zoom[0] <= p.value <= zoom[1]],
+                            coupling, coupling_bounds, settings))
+    if coupling_result is None:
+        return tuple(curves)
+    width = np.array([coupling_bounds[1] - coupling_bounds[0], zoom[1] - zoom[0]])
+    seeds = []
+    for point in coupling_result.special_points:
+        if point.kind not in (PointKind.FOLD, PointKind.HOPF) or not point.located:
+            continue
+        here = np.array([point.value, law_parameter.value]) / width
+
+        def passes(curve: Curve) -> bool:
+            columns = [curve.parameters.index(coupling.name), curve.parameters.index(law_parameter.name)]
+            return bool(len(curve)) and float(np.min(np.max(np.abs(curve.values[:, columns] / width - here),
+                                                            axis=1))) < 1e-3
+
+        traced = any(curve.kind is point.kind and passes(curve) for curve in curves)
+        if not traced:
+            seeds.append(point)
+    if seeds:
+        other = ContinuationProblem(system=system, parameter=coupling, bounds=coupling_bounds)
+        curves += curves_of(other, seeds, law_parameter, zoom, settings)
+    return tuple(curves)
 
 
 def _study_network(problem: Problem, law: ControlLaw, trajectory: TrajectoryFunction | None, stage: Callable,
@@ -709,27 +783,3 @@ def _set_up(problem: Problem, law: ControlLaw, names: tuple[str, ...]):
             raise
         system, (coupling,) = continuation_parameters(problem, law, names[1:])
         return system, None, coupling, str(error)
-
-
-def _confirm(problem: Problem, law: ControlLaw, critical: Sequence[CriticalPoint], evaluator: Evaluator,
-             settings: ConfirmationSettings) -> list[CriticalPoint]:
-    """One batch of simulations for all critical values of all parameters."""
-    confirmed: list[CriticalPoint] = []
-    by_parameter: dict[str, list[CriticalPoint]] = {}
-    for point in critical:
-        by_parameter.setdefault(point.parameter, []).append(point)
-    for name, points in by_parameter.items():
-        values = [CriticalValue(parameter=name, value=p.value, observable=p.observable,
-                                holds_below=p.locked_below if p.observable is Observable.SYNCHRONISED
-                                else not p.locked_below,
-                                meaning=p.meaning, oscillators=p.oscillators) for p in points]
-        usable = [(p, v) for p, v in zip(points, values) if p.value != 0.0]
-        checks = confirm_critical_values(
-            [v for _, v in usable],
-            lambda value, name=name: apply_parameter(problem, law, name, value),
-            evaluator,
-            settings,
-        )
-        by_point = {id(p): check for (p, _), check in zip(usable, checks)}
-        confirmed.extend(replace(p, confirmation=by_point.get(id(p))) for p in points)
-    return sorted(confirmed, key=lambda p: (p.parameter, p.value))

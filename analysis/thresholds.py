@@ -72,16 +72,17 @@ from __future__ import annotations
 
 import enum
 import math
-from collections.abc import Generator, Mapping, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass, replace
 
-from crystalbox import Evaluation, Problem
+from crystalbox import ControlLaw, Evaluation, Problem
 from crystalbox.evaluation import NO_FREQUENCY
 from crystalbox.evaluator import Evaluator, evaluate_pairs
 from crystalbox.frequency import FrequencyMeasure, transient_start
 from crystalbox.records import json_number
 
-from .confirmation import Apply, frequency_spread
+Apply = Callable[[float], tuple[Problem, ControlLaw]]
+"""The full problem and law at a value of the parameter (:func:`analysis.parameters.apply_parameter`)."""
 
 # Slip estimates within this of a half are rounded down (floating-point noise on ΔN/2).
 _HALF_SLIP_SLACK = 1e-9
@@ -328,6 +329,14 @@ class Threshold:
             "method": self.method,
             "records": [record.to_json() for record in self.records],
         }
+
+
+def frequency_spread(evaluation: Evaluation) -> float:
+    """``max Ω − min Ω`` of an evaluation, NaN when a frequency is missing."""
+    omega = evaluation.omega
+    if not omega or any(math.isnan(w) for w in omega):
+        return math.nan
+    return max(omega) - min(omega)
 
 
 def analysed_window(problem: Problem) -> float:

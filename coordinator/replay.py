@@ -251,14 +251,26 @@ def _damage_line(log: RunLog, damage: Damage) -> str:
 
 
 def _critical(record: Mapping[str, Any], version: int | None) -> str:
-    """``k = 0.25: meaning`` of a critical value (written by the analysis service: read leniently)."""
-    try:
-        value = _cost(number_from_json(record.get("value", record.get("param")), "critical value",
-                                       legacy_null=version == 1))
-    except ValueError:
-        value = "?"
+    """``k = 0.25 (full system 0.26): fold, phase_locked → drifting`` of a critical value.
+
+    Written by the analysis service: read leniently (``predicted`` and ``full_system`` since
+    the analysis locates thresholds on the full system; ``value`` and ``meaning`` before).
+    """
+    def number(key: str, *fallbacks: str) -> str:
+        raw = record.get(key)
+        for other in fallbacks:
+            raw = record.get(other) if raw is None else raw
+        try:
+            return _cost(number_from_json(raw, "critical value", legacy_null=version == 1))
+        except ValueError:
+            return "?"
+
     parameter = printable(record.get("parameter", record.get("kind", "?")))
-    return f"{parameter} = {value}: {printable(record.get('meaning', ''))}"
+    if "predicted" not in record:
+        return f"{parameter} = {number('value', 'param')}: {printable(record.get('meaning', ''))}"
+    what = f"{printable(record.get('kind', ''))}, {printable(record.get('below', ''))} → " \
+           f"{printable(record.get('above', ''))}"
+    return f"{parameter} = {number('predicted')} (full system {number('full_system')}): {what}"
 
 
 #: A law's text is shown whole up to this many characters (the codec's byte limit is 64 KiB).

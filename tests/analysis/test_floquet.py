@@ -161,6 +161,18 @@ def test_loss_of_locking_is_not_periodic(desync_problem):
     assert result.closure < 0.01  # it was the shooting, not the closure test, that decided
 
 
+def test_shooting_that_diverges_stops_instead_of_integrating_where_it_leads(desync_problem):
+    """At k = 0.02 after 1500 time units Newton walks off to a large, stiff oscillation.
+
+    Before the guard on how far the start may move, the next variational integration there
+    ran for minutes (DOP853 at rtol 1e-11 on a stiff orbit); now shooting fails within its
+    first steps and says why.
+    """
+    result = floquet(desync_problem, law(desync_problem, "-k*xdot0", k=0.02), FloquetSettings(transient=1500.0))
+    assert result.status in (FloquetStatus.NEWTON_FAILED, FloquetStatus.NOT_PERIODIC), result.message
+    assert "left the admissible region" in result.message and result.newton_iterations <= 3
+
+
 def test_uncontrolled_sync_preset_is_not_periodic(sync_problem):
     # Outside the Arnold tongue (Δω = 0.04 > c = 0.022): a beat at sqrt(Δω² − c²) ≈ 0.033.
     result = floquet(sync_problem, law(sync_problem, "0"), FloquetSettings(transient=300.0))

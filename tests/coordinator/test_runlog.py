@@ -161,7 +161,12 @@ def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tm
                 "equilibria": [{"state": [1.0, 1.2, 0.3], "stable": True, "eigenvalues": [[-0.1, 0.0]]},
                                {"state": (0.0, 0.0, float("nan")), "stable": None, "kind": "trivial"}],
                 "continuation": [continuation],
-                "critical_values": [{"parameter": "k", "value": 0.25, "meaning": "fold: locking lost"}],
+                "critical_values": [{"parameter": "k", "predicted": 0.25, "full_system": 0.2625,
+                                     "below": "phase_locked", "above": "drifting", "kind": "fold",
+                                     "method": "bisection on direct simulations"}],
+                "regions": [{"parameter": "k", "regions": [
+                    {"from": 0.0, "to": 0.25, "regime": "phase_locked", "attractors": ["phase_locked"]},
+                    {"from": 0.25, "to": 1.0, "regime": "drifting", "attractors": ["drifting"]}]}],
                 "floquet": {"verdict": "stable", "multipliers": [[0.5, 0.0]], "message": None},
                 "report": f"report-{i}.md"} for i, member in enumerate(log.front)]
     with AnalysisLogWriter(analysis_log_path(run_log), run_id=log.run_id, run_log=run_log) as writer:
@@ -183,7 +188,7 @@ def test_the_analysis_log_beside_the_run_log_is_read_by_replay(uninterrupted, tm
     assert replayed.analysis_path == tmp_path / "analysis.mcap" and len(replayed.analysis) == len(log.front)
     text = format_replay(replayed)
     assert f"analysis ({tmp_path / 'analysis.mcap'}): {len(log.front)} law(s)" in text
-    assert "k = 0.25: fold: locking lost" in text and "report report-0.md" in text
+    assert "k = 0.25 (full system 0.2625): fold, phase_locked → drifting" in text and "report report-0.md" in text
     assert replay_json(replayed)["analysis"] == records
 
 
