@@ -33,15 +33,31 @@ from crystalbox.evaluator import Evaluator
 from crystalbox.records import json_number
 
 from .arclength import ContinuationProblem
+from .averaging import probe_states
 from .branches import ContinuationResult, PointKind, SpecialPoint, wrapped
 from .cycles import CycleBranch, CycleSettings, continue_cycle
 from .engine import Engine, continue_equilibria
+from .harmonic_balance import HarmonicBalanceResult, HarmonicBranch, continue_harmonic_balance, harmonic_convergence
 from .orbits import OrbitSettings, continue_orbit
-from .parameters import GAIN, ContinuationParameter, apply_parameter, gain_law, moved_to
-from .regimes import Edge, Regime, RegimeMap, StableSegment, equilibrium_segments, regime_map, trivial_segments
+from .parameters import (
+    GAIN,
+    ContinuationParameter,
+    apply_parameter,
+    continuation_parameter,
+    gain_law,
+    moved_to,
+    nominal_value,
+    parameter_names,
+)
+from .regimes import Edge, Regime, RegimeMap, Region, StableSegment, equilibrium_segments, regime_map, trivial_segments
 from .thresholds import FullRegime, Threshold, ThresholdSearch, ThresholdSettings, locate_thresholds
 
 logger = logging.getLogger(__name__)
+
+#: How the study searches the full system's thresholds: simulations twice the problem's
+#: window, scored over their second half, so that the slips of the approach to the
+#: attractor do not count as drifting.
+SETTLED_SEARCH = ThresholdSettings(window_factor=2.0, settle=0.5)
 
 _FULL = {Regime.PHASE_LOCKED: FullRegime.LOCKED, Regime.LIBRATION: FullRegime.LOCKED,
          Regime.DRIFTING: FullRegime.DRIFTING, Regime.QUENCHED: FullRegime.QUENCHED}
@@ -95,28 +111,38 @@ class ThresholdEntry:
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class ParameterStudy:
-    """Everything :func:`study_parameter` found for one parameter."""
+    """Everything :func:`study_parameter` found for one parameter.
 
-    continuation: ContinuationResult
+    ``continuation`` is None where first-order averaging does not depend on the parameter
+    (a law whose first harmonic vanishes, such as cos ẋ1): ``harmonic`` then holds the
+    harmonic balance of the full system continued in it, which gives the regimes.
+    """
+
+    parameter: str
+    bounds: tuple[float, float]
+    continuation: ContinuationResult | None
     cycles: tuple[CycleBranch, ...]
     regimes: RegimeMap | None
     thresholds: tuple[ThresholdEntry, ...]
+    harmonic: HarmonicStudy | None = None
     warnings: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
 
-    @property
-    def parameter(self) -> str:
-        return self.continuation.parameter
-
     def to_json(self) -> dict:
-        """The continuation's keys plus ``cycles, regions, thresholds, warnings, notes``.
+        """The continuation's keys plus ``cycles, regions, thresholds, harmonic_balance, warnings, notes``.
 
         ``special_points`` holds the equilibria's points and the cycles' (``cycle_end``,
         ``cycle_fold``, ``torus``, ``period_doubling``, each with ``cycle``: its index
         into ``cycles``), ordered by parameter value; phases wrapped into (−π, π].
         """
-        data = self.continuation.to_json()
-        phases = self.continuation.phase_columns
+        if self.continuation is not None:
+            data = self.continuation.to_json()
+            phases = self.continuation.phase_columns
+        else:
+            data = {"parameter": self.parameter, "bounds": [json_number(b) for b in self.bounds],
+                    "state_names": [], "fixed": {}, "engine": "harmonic_balance", "branches": [],
+                    "special_points": []}
+            phases = ()
         points = [dict(p, system="averaged") for p in data["special_points"]]
         for index, cycle in enumerate(self.cycles):
             for point in cycle.special_points:
@@ -132,6 +158,7 @@ class ParameterStudy:
         data["cycles"] = [cycle.to_json() for cycle in self.cycles]
         data["regions"] = [] if self.regimes is None else self.regimes.to_json()
         data["thresholds"] = [entry.to_json() for entry in self.thresholds]
+        data["harmonic_balance"] = None if self.harmonic is None else self.harmonic.to_json()
         data["warnings"] = list(self.warnings)
         data["notes"] = list(self.notes)
         return data
@@ -139,6 +166,22 @@ class ParameterStudy:
 
 def _sort_key(value) -> float:
     return value if isinstance(value, float) else math.inf
+
+
+def averaging_sees(problem: Problem, polar: ContinuationProblem, *, tolerance: float = 1e-10) -> bool:
+    """Whether the averaged equations depend on the parameter at all (numerically, at probe states).
+
+    A law whose first harmonic vanishes on every orbit (cos ẋ1: cos of a sinusoid has
+    even harmonics only) keeps its gain as a symbol of the quadrature integrands, but the
+    averages do not change with it: ``|∂F/∂p|`` at the probe states is rounding noise.
+    """
+    value = polar.parameter.value
+    for state in probe_states(polar.system, problem):
+        derivative = polar.derivative(state, value)
+        scale = max(1.0, float(np.nanmax(np.abs(polar.field(state, value)))))
+        if np.nanmax(np.abs(derivative)) > tolerance * scale:
+            return True
+    return False
 
 
 def quench_amplitudes(problem: Problem) -> np.ndarray:
@@ -240,6 +283,60 @@ def _as_point(cycle: CycleBranch, point) -> SpecialPoint:
                         meaning=point.meaning)
 
 
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class HarmonicStudy:
+    """The harmonic balance of the full system's locked orbit at the nominal parameters.
+
+    ``convergence`` holds the solutions for 1, 3, …, H harmonics (the frequency's
+    convergence in H); ``branch`` the continuation in the law parameter to the fold where
+    the locked orbit ceases to exist (run when first-order averaging cannot see the law
+    parameter), else None.
+    """
+
+    convergence: tuple[HarmonicBalanceResult, ...]
+    branch: HarmonicBranch | None = None
+
+    def to_json(self) -> dict:
+        return {"convergence": [r.to_json() for r in self.convergence],
+                "branch": None if self.branch is None else self.branch.to_json()}
+
+
+
+def harmonic_study(problem: Problem, law: ControlLaw, parameter: str, bounds: tuple[float, float], harmonics: int,
+                    continue_it: bool) -> HarmonicStudy:
+    """Harmonic balance at 1, 3, …, ``harmonics``; continued in ``parameter`` (downwards from the nominal) if asked.
+
+    The continuation starts at the nominal value (where the locked orbit was found), so
+    its interval reaches from there over ``bounds``.
+    """
+    orders = tuple(range(1, harmonics + 1, 2)) if harmonics % 2 else tuple(range(1, harmonics, 2)) + (harmonics,)
+    convergence = harmonic_convergence(problem, law, orders)
+    if not continue_it or not convergence[-1].converged:
+        return HarmonicStudy(convergence=convergence)
+    nominal = nominal_value(problem, law, parameter)
+    reach = (min(bounds[0], nominal), max(bounds[1], nominal))
+    branch = continue_harmonic_balance(problem, law, parameter, reach, convergence[-1].harmonics,
+                                       start=convergence[-1])
+    return HarmonicStudy(convergence=convergence, branch=branch)
+
+
+def harmonic_regimes(parameter: str, bounds: tuple[float, float], branch: HarmonicBranch) -> RegimeMap | None:
+    """The regimes harmonic balance predicts: locked on the branch's side of its first fold, drifting beyond.
+
+    Harmonic balance does not decide stability, so the prediction is that of the locked
+    orbit's existence; the threshold stage checks it on the full system.
+    """
+    fold = branch.threshold
+    if fold is None or not bounds[0] < fold < bounds[1]:
+        return None
+    locked_above = float(branch.values[0]) > fold
+    below, above = (Regime.DRIFTING, Regime.PHASE_LOCKED) if locked_above else (Regime.PHASE_LOCKED, Regime.DRIFTING)
+    edge = Edge(value=fold, below=below, above=above, point=None, located=True, cause="harmonic_balance_fold")
+    regions = (Region(low=bounds[0], high=fold, regime=below, attractors=(below,)),
+               Region(low=fold, high=bounds[1], regime=above, attractors=(above,)))
+    return RegimeMap(parameter=parameter, bounds=bounds, regions=regions, edges=(edge,))
+
+
 def orbit_torus(problem: Problem, law: ControlLaw, regimes: RegimeMap,
                 settings: OrbitSettings = OrbitSettings()) -> TorusFunction:
     """A :data:`TorusFunction` that continues the full system's periodic orbit to its Neimark–Sacker point.
@@ -334,24 +431,26 @@ def thresholds_of(
 def study_parameter(
     problem: Problem,
     law: ControlLaw,
-    polar: ContinuationProblem,
+    name: str,
+    bounds: tuple[float, float],
     *,
     engine: Engine,
     evaluator: Evaluator | None = None,
     cycle_settings: CycleSettings = CycleSettings(),
-    threshold_settings: ThresholdSettings = ThresholdSettings(),
+    threshold_settings: ThresholdSettings = SETTLED_SEARCH,
     orbit_settings: OrbitSettings | None = OrbitSettings(),
+    harmonics: int = 7,
     warnings: Sequence[str] = (),
 ) -> ParameterStudy:
-    """Steps 1–4 of the module docstring for one continuation problem.
+    """Steps 1–4 of the module docstring for one parameter of one law.
 
     Parameters
     ----------
     problem, law
-        The full problem and the law as found (for ``gamma`` without the gain: the
-        direct simulations multiply it by a literal).
-    polar
-        The averaged system with the parameter and its bounds.
+        The full problem (overrides applied) and the law as found (for ``gamma`` without
+        the gain: the direct simulations multiply it by a literal).
+    name, bounds
+        The parameter (:func:`analysis.parameters.parameter_names`) and its interval.
     engine
         The engine of the equilibria's continuation.
     evaluator
@@ -359,9 +458,32 @@ def study_parameter(
     orbit_settings
         How the full system's periodic orbit is continued to the Neimark–Sacker point of
         an edge between a phase-locked state and a libration; None skips it.
+    harmonics
+        Harmonics of the harmonic balance used where first-order averaging does not depend
+        on the parameter.
     warnings
         Validity warnings to carry (e.g. :attr:`analysis.analyze.Analysis.warnings`).
+
+    Raises
+    ------
+    ConfigError
+        On a parameter name the law and problem do not have.
     """
+    if name not in parameter_names(problem, law):
+        raise ConfigError(f"cannot continue in {name!r}; this law and problem have: "
+                          f"{', '.join(parameter_names(problem, law))}")
+    low, high = (float(b) for b in bounds)
+    try:
+        system, parameter = continuation_parameter(problem, law, name)
+    except ConfigError as blind:
+        return _blind_study(problem, law, name, (low, high), str(blind), evaluator=evaluator,
+                            threshold_settings=threshold_settings, harmonics=harmonics, warnings=warnings)
+    polar = ContinuationProblem(system=system, parameter=parameter, bounds=(low, high))
+    if not averaging_sees(problem, polar):
+        return _blind_study(problem, law, name, (low, high),
+                            f"the averages do not change with {name} (|∂F/∂{name}| is rounding noise)",
+                            evaluator=evaluator, threshold_settings=threshold_settings, harmonics=harmonics,
+                            warnings=warnings)
     result = continue_equilibria(polar, engine=engine)
     family = cycles_of(problem, law, polar, result, cycle_settings)
     cycles, notes = family.cycles, list(family.notes)
@@ -374,7 +496,27 @@ def study_parameter(
     if regimes is not None:
         torus = None if orbit_settings is None else orbit_torus(problem, law, regimes, orbit_settings)
         thresholds = thresholds_of(problem, law, regimes, evaluator, threshold_settings, torus=torus)
-    notes.append("averaging predicts, the full system decides: each threshold's full_system value is where "
-                 "direct simulations of the full system change regime")
-    return ParameterStudy(continuation=result, cycles=cycles, regimes=regimes, thresholds=thresholds,
-                          warnings=tuple(warnings), notes=tuple(notes))
+    notes.append(_DECIDES)
+    return ParameterStudy(parameter=name, bounds=(low, high), continuation=result, cycles=cycles, regimes=regimes,
+                          thresholds=thresholds, warnings=tuple(warnings), notes=tuple(notes))
+
+
+_DECIDES = ("averaging predicts, the full system decides: each threshold's full_system value is where direct "
+            "simulations of the full system change regime (or, between a phase-locked state and a libration, "
+            "where its periodic orbit loses stability)")
+
+
+def _blind_study(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float], why: str, *,
+                 evaluator: Evaluator | None, threshold_settings: ThresholdSettings, harmonics: int,
+                 warnings: Sequence[str]) -> ParameterStudy:
+    """The parameter the averaged equations do not see: harmonic balance of the full system instead."""
+    notes = [f"first-order averaging does not depend on {name} ({why}): the regimes come from the harmonic "
+             "balance of the full system's locked orbit, continued in it"]
+    harmonic = harmonic_study(problem, law, name, bounds, max(harmonics, 1), True) if harmonics else None
+    regimes = None if harmonic is None or harmonic.branch is None else harmonic_regimes(name, bounds, harmonic.branch)
+    if harmonic is not None and not harmonic.convergence[-1].converged:
+        notes.append(f"no locked orbit at the nominal {name}: {harmonic.convergence[-1].message}")
+    thresholds = () if regimes is None else thresholds_of(problem, law, regimes, evaluator, threshold_settings)
+    notes.append(_DECIDES)
+    return ParameterStudy(parameter=name, bounds=bounds, continuation=None, cycles=(), regimes=regimes,
+                          thresholds=thresholds, harmonic=harmonic, warnings=tuple(warnings), notes=tuple(notes))

@@ -62,17 +62,23 @@ from .continuation import Crystalbox
 from .cycles import CycleSettings
 from .engine import Engine, continue_equilibria
 from .floquet import FloquetResult, FloquetSettings, floquet
-from .harmonic_balance import (
-    HarmonicBalanceResult,
-    HarmonicBranch,
-    continue_harmonic_balance,
-    harmonic_convergence,
-)
 from .network import OrderParameterComparison, compare_order_parameter
 from .orbits import OrbitSettings
-from .parameter_study import CycleFamily, ThresholdEntry, cycles_of, orbit_torus, regimes_of, thresholds_of
+from .parameter_study import (
+    SETTLED_SEARCH,
+    CycleFamily,
+    averaging_sees,
+    HarmonicStudy,
+    ThresholdEntry,
+    cycles_of,
+    harmonic_regimes,
+    harmonic_study,
+    orbit_torus,
+    regimes_of,
+    thresholds_of,
+)
 from .parameters import GAIN, continuation_parameters
-from .regimes import Edge, Regime, RegimeMap, Region
+from .regimes import RegimeMap
 from .thresholds import ThresholdSettings
 from .symbolic import PreparedLaw, prepare_law
 from .two_parameter import ContourData, contour_data, curves_of
@@ -159,7 +165,7 @@ class StudySettings:
     grid: int = 11
     two_parameter: bool = True
     cycles: CycleSettings | None = CycleSettings()
-    thresholds: ThresholdSettings | None = ThresholdSettings()
+    thresholds: ThresholdSettings | None = SETTLED_SEARCH
     orbits: OrbitSettings | None = OrbitSettings()
     harmonics: int = 7
     floquet: FloquetSettings | None = FloquetSettings()
@@ -178,20 +184,6 @@ class StudySettings:
             object.__setattr__(self, "engine", Crystalbox(self.continuation))
         elif not isinstance(self.engine, Engine):
             raise ValueError(f"engine must have a name and run(problem, starts=...), got {self.engine!r}")
-
-
-@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
-class HarmonicStudy:
-    """The harmonic balance of the full system's locked orbit at the nominal parameters.
-
-    ``convergence`` holds the solutions for 1, 3, …, H harmonics (the frequency's
-    convergence in H); ``branch`` the continuation in the law parameter to the fold where
-    the locked orbit ceases to exist (run when first-order averaging cannot see the law
-    parameter), else None.
-    """
-
-    convergence: tuple[HarmonicBalanceResult, ...]
-    branch: HarmonicBranch | None = None
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -582,6 +574,11 @@ def study_law(
         return continue_equilibria(continued, engine=settings.engine)
 
     law_title = f"continuation in {parameter} over [{law_bounds[0]:.4g}, {law_bounds[1]:.4g}]"
+    if law_parameter is not None and not averaging_sees(problem, ContinuationProblem(
+            system=system, parameter=law_parameter, bounds=law_bounds)):
+        # cos ẋ1: the gain stays a symbol of the quadrature, but the averages do not change with it.
+        law_parameter, unusable = None, (f"the averaged equations do not change with {parameter} (the law's "
+                                         "first harmonic vanishes on every orbit)")
     if law_parameter is not None:
         law_result = stage(Stage.LAW_CONTINUATION, law_title, lambda: run(law_parameter, law_bounds)).value
     else:
@@ -630,9 +627,9 @@ def study_law(
         title = (f"harmonic balance of the locked orbit (1 to {settings.harmonics} harmonics)"
                  + (f" and its continuation in {parameter}" if blind else ""))
         balanced = stage(Stage.HARMONIC_BALANCE, title,
-                         lambda: _harmonic_study(problem, law, parameter, law_bounds, settings.harmonics, blind))
+                         lambda: harmonic_study(problem, law, parameter, law_bounds, settings.harmonics, blind))
         if balanced.ok and balanced.value.branch is not None:
-            harmonic_map = _harmonic_regimes(parameter, law_bounds, balanced.value.branch)
+            harmonic_map = harmonic_regimes(parameter, law_bounds, balanced.value.branch)
             if harmonic_map is not None:
                 maps.append(harmonic_map)
 
@@ -683,35 +680,6 @@ def study_law(
         stage(Stage.KURAMOTO, "Kuramoto order parameter, controlled and uncontrolled",
               lambda: _kuramoto(problem, law, trajectory))
     return done(critical)
-
-
-def _harmonic_study(problem: Problem, law: ControlLaw, parameter: str, bounds: tuple[float, float], harmonics: int,
-                    continue_it: bool) -> HarmonicStudy:
-    """Harmonic balance at 1, 3, …, ``harmonics``; continued in ``parameter`` (downwards from the nominal) if asked."""
-    orders = tuple(range(1, harmonics + 1, 2)) if harmonics % 2 else tuple(range(1, harmonics, 2)) + (harmonics,)
-    convergence = harmonic_convergence(problem, law, orders)
-    if not continue_it or not convergence[-1].converged:
-        return HarmonicStudy(convergence=convergence)
-    branch = continue_harmonic_balance(problem, law, parameter, bounds, convergence[-1].harmonics,
-                                       start=convergence[-1])
-    return HarmonicStudy(convergence=convergence, branch=branch)
-
-
-def _harmonic_regimes(parameter: str, bounds: tuple[float, float], branch: HarmonicBranch) -> RegimeMap | None:
-    """The regimes harmonic balance predicts: locked on the branch's side of its first fold, drifting beyond.
-
-    Harmonic balance does not decide stability, so the prediction is that of the locked
-    orbit's existence; the threshold stage checks it on the full system.
-    """
-    fold = branch.threshold
-    if fold is None or not bounds[0] < fold < bounds[1]:
-        return None
-    locked_above = float(branch.values[0]) > fold
-    below, above = (Regime.DRIFTING, Regime.PHASE_LOCKED) if locked_above else (Regime.PHASE_LOCKED, Regime.DRIFTING)
-    edge = Edge(value=fold, below=below, above=above, point=None, located=True, cause="harmonic_balance_fold")
-    regions = (Region(low=bounds[0], high=fold, regime=below, attractors=(below,)),
-               Region(low=fold, high=bounds[1], regime=above, attractors=(above,)))
-    return RegimeMap(parameter=parameter, bounds=bounds, regions=regions, edges=(edge,))
 
 
 def _curves(system, law_parameter, zoom, law_result: ContinuationResult, coupling, coupling_bounds,

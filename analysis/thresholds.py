@@ -140,6 +140,12 @@ class ThresholdSettings:
         Most simulations per threshold (bracketing included).
     window_factor
         Lengthen every simulation's window ``t_end − t_start`` by this factor (≥ 1).
+    settle
+        If set, score every simulation with the ``robust`` measure over its trailing
+        ``1 − settle`` (its ``transient_fraction`` = ``settle``): the slips of the approach
+        to the attractor are then not counted, only those of the regime itself (a pair
+        that locks after a few slips is locked). None keeps the problem's own measure.
+        With ``window_factor = 2`` and ``settle = 0.5`` the analysed window keeps its length.
 
     Raises
     ------
@@ -154,6 +160,7 @@ class ThresholdSettings:
     max_rounds: int = 20
     max_simulations: int = 200
     window_factor: float = 1.0
+    settle: float | None = None
 
     def __post_init__(self) -> None:
         if not (_is_real(self.relative_tolerance) and 0 < self.relative_tolerance < 1):
@@ -170,6 +177,8 @@ class ThresholdSettings:
                              f"strictly increasing numbers, got {offsets!r}")
         if self.absolute_scale is not None and not (_is_real(self.absolute_scale) and self.absolute_scale > 0):
             raise ValueError(f"ThresholdSettings.absolute_scale must be > 0 or None, got {self.absolute_scale!r}")
+        if self.settle is not None and not (_is_real(self.settle) and 0 <= self.settle < 0.95):
+            raise ValueError(f"ThresholdSettings.settle must be in [0, 0.95) or None, got {self.settle!r}")
         if not (_is_real(self.window_factor) and self.window_factor >= 1):
             raise ValueError(f"ThresholdSettings.window_factor must be a finite number >= 1, got {self.window_factor!r}")
         # Bracketing alone simulates p* and two values per offset.
@@ -403,6 +412,15 @@ def lengthened(problem: Problem, factor: float) -> Problem:
     ))
 
 
+def searched(problem: Problem, settings: ThresholdSettings) -> Problem:
+    """The problem a search simulates: lengthened by ``window_factor``, scored after ``settle`` if set."""
+    problem = lengthened(problem, settings.window_factor)
+    if settings.settle is None:
+        return problem
+    return replace(problem, measure=replace(problem.measure, kind=FrequencyMeasure.ROBUST,
+                                            transient_fraction=settings.settle))
+
+
 def _method(problem: Problem, settings: ThresholdSettings) -> str:
     simulation = problem.simulation
     return (f"bisection on direct simulations (|ΔΩ|, phase slips over t = {simulation.t_start:g}…"
@@ -519,7 +537,7 @@ def locate_thresholds(
     def pair(value: float) -> tuple:
         if value not in problems:
             problem, law = apply(value)
-            problems[value] = (lengthened(problem, settings.window_factor), law)
+            problems[value] = (searched(problem, settings), law)
         return problems[value]
 
     searches: dict[int, _Search] = {}

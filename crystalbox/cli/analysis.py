@@ -129,7 +129,8 @@ def add_commands(commands) -> None:
     an.add_argument("--laws", type=count_type(0), default=0, metavar="N",
                     help="analyse only the first N laws of the front (default 0: all)")
     an.add_argument("--quick", action="store_true",
-                    help="skip the families, the (c, k) plane, the Floquet shooting and the Arnold tongue")
+                    help="skip the families, the (c, k) plane, the Floquet shooting, the full system's periodic "
+                         "orbits and harmonic balance, and the Arnold tongue")
     an.add_argument("--connect", metavar="ENDPOINT",
                     help="run the direct simulations on the workers of the router at ENDPOINT")
     add_namespace_argument(an)
@@ -245,7 +246,7 @@ def _service_settings(quick: bool, laws: int, *, engine=None, tree_limits=None, 
     if not quick:
         return ServiceSettings(study=StudySettings(engine=engine), tree_limits=limits, isolation=isolation, **bounds)
     study = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None,
-                          engine=engine)
+                          orbits=None, harmonics=0, engine=engine)
     return ServiceSettings(study=study, tongue_detunings=0, tongue_couplings=0, tree_limits=limits,
                            isolation=isolation, **bounds)
 
@@ -313,11 +314,16 @@ def analyze_command(args: argparse.Namespace) -> int:
     if args.continue_in:
         if args.range is None:
             raise ConfigError("--continue needs --range LOW:HIGH")
-        from analysis.engine import continue_law
+        from analysis.parameter_study import study_parameter
+        from workers.fast import warm_up
 
         problem = apply_overrides(problem, dict(args.overrides))
-        result = continue_law(problem, law, args.continue_in, args.range, engine=ENGINES[args.engine]())
-        print(json.dumps(result.to_json(), indent=1) if args.json else _format_continuation(result))
+        warnings = analyze(problem, law).warnings
+        warm_up()
+        with _evaluator(args.connect, args.namespace) as evaluator:
+            study = study_parameter(problem, law, args.continue_in, args.range, engine=ENGINES[args.engine](),
+                                    evaluator=evaluator, warnings=warnings)
+        print(json.dumps(study.to_json(), indent=1) if args.json else _format_parameter_study(study))
         return 0
     if args.report:
         from analysis.report import analysis_record, write_report
@@ -339,16 +345,46 @@ def analyze_command(args: argparse.Namespace) -> int:
     return 0
 
 
-def _format_continuation(result) -> str:
-    lines = [f"continuation in {result.parameter} over [{result.bounds[0]:g}, {result.bounds[1]:g}] "
-             f"({result.engine}): {len(result.branches)} branch(es)"]
-    for i, branch in enumerate(result.branches):
-        lines.append(f"  branch {i}: {len(branch)} points, {result.parameter} from {branch.values[0]:.6g} to "
-                     f"{branch.values[-1]:.6g}, ends: {', '.join(str(e) for e in branch.ends)}")
-    lines.append("special points:")
-    for point in result.special_points:
-        lines.append(f"  {point.kind:<8} {result.parameter} = {point.value:.10g}"
-                     f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+def _format_parameter_study(study) -> str:
+    """The text form of ``analyze --continue``: branches, special points, regimes, thresholds, notes."""
+    name = study.parameter
+    lines = []
+    result = study.continuation
+    if result is not None:
+        lines.append(f"continuation in {name} over [{result.bounds[0]:g}, {result.bounds[1]:g}] "
+                     f"({result.engine}): {len(result.branches)} branch(es)")
+        for i, branch in enumerate(result.branches):
+            lines.append(f"  branch {i}: {len(branch)} points, {name} from {branch.values[0]:.6g} to "
+                         f"{branch.values[-1]:.6g}, ends: {', '.join(str(e) for e in branch.ends)}")
+        lines.append("special points:")
+        for point in result.special_points:
+            lines.append(f"  {point.kind:<8} {name} = {point.value:.10g}"
+                         f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+    for cycle in study.cycles:
+        lines.append(f"cycle from the Hopf point at {name} = {cycle.hopf_value:.10g}: {len(cycle)} cycles; "
+                     f"{cycle.message}")
+        for point in cycle.special_points:
+            lines.append(f"  {point.kind:<9} {name} = {point.value:.10g}"
+                         f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+    if study.harmonic is not None:
+        for balance in study.harmonic.convergence:
+            lines.append(f"harmonic balance H = {balance.harmonics}: {balance.status.code}, "
+                         f"Omega = {balance.frequency:.8g}")
+        if study.harmonic.branch is not None:
+            lines.append(f"harmonic balance continued in {name}: {study.harmonic.branch.message}")
+    if study.regimes is not None:
+        lines.append("regimes (averaged system, from all attractors):")
+        for region in study.regimes.regions:
+            lines.append(f"  {name} in [{region.low:.6g}, {region.high:.6g}]: {region.regime}"
+                         + (f" (attractors: {', '.join(map(str, region.attractors))})"
+                            if len(region.attractors) > 1 else ""))
+    if study.thresholds:
+        lines.append("thresholds (predicted -> full system):")
+        for entry in study.thresholds:
+            full = f"{entry.full_system:.6g}" if entry.full_system == entry.full_system else "not located"
+            lines.append(f"  {entry.edge.kind:<12} {name} = {entry.predicted:.8g} -> {full} "
+                         f"({entry.edge.below} below, {entry.edge.above} above): {entry.method}")
+    lines += [f"warning: {w}" for w in study.warnings] + [f"note: {n}" for n in study.notes]
     return "\n".join(lines)
 
 

@@ -3,7 +3,7 @@ and direct simulations, the report's files, the /analysis record."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
 from pathlib import Path
 
 import matplotlib.image
@@ -11,15 +11,14 @@ import numpy as np
 import pytest
 
 from analysis import EquilibriumSettings, average, find_equilibria, is_synchronised
-from analysis.confirmation import Observable
 from analysis.arclength import ContinuationSettings
 from analysis.figures import draw_bifurcation
 from analysis.parameters import continuation_parameter
 from analysis.arclength import ContinuationProblem
 from analysis.continuation import continuation
 from analysis.report import analysis_record, stable_intervals, write_report
-from analysis.study import Stage, StageStatus, StudySettings, critical_points, locked_at, study_law
-from crystalbox import ControlLaw, CrystalboxError, Evaluation, Problem, parse_infix
+from analysis.study import Stage, StageStatus, StudySettings, locked_at, study_law
+from crystalbox import CrystalboxError, Problem, parse_infix
 from analysis.log import CHANNELS as ANALYSIS_CHANNELS
 from crystalbox.io.runlog import check_record
 from workers.fast import FastEvaluator
@@ -49,45 +48,50 @@ def desync_k(desync_problem):
                         ContinuationSettings())
 
 
-def test_critical_values_of_the_paper_law_agree_with_independent_searches(desync_problem, desync_k):
-    critical = critical_points(desync_k)
-    lost = [c for c in critical if c.observable is Observable.SYNCHRONISED and c.locked_below]
-    assert lost, [c.sentence for c in critical]
-    k_star = lost[0].value
-    assert 0.01 < k_star < 0.03  # the paper reads about 0.05 off its figure; the computation says otherwise
-    for c in critical:
-        delta = 2e-3
-        assert locked_at(desync_k, c.value - delta) is c.locked_below
-        assert locked_at(desync_k, c.value + delta) is not c.locked_below
+def test_stable_intervals_of_the_paper_law_agree_with_independent_searches(desync_problem, desync_k):
+    intervals = stable_intervals(desync_k)
+    k_star = intervals[0][1]
+    assert intervals[0][0] == 0.0 and 0.01 < k_star < 0.03  # the paper reads about 0.05 off its figure
+    fold = next(p for p in desync_k.special_points if p.kind == "fold")
+    assert k_star == pytest.approx(fold.value, abs=2e-4)
     # independent: the equilibrium search of analysis.equilibria on both sides of k*
     assert synchronised_by_search(desync_problem, "-k*xdot0", k_star - 2e-3)
     assert not synchronised_by_search(desync_problem, "-k*xdot0", k_star + 2e-3)
-    intervals = stable_intervals(desync_k)
-    assert intervals[0][0] == 0.0 and intervals[0][1] == pytest.approx(k_star, abs=2e-4)
+    for delta in (2e-3, -2e-3):
+        assert locked_at(desync_k, fold.value - delta) is (delta > 0)
 
 
 @pytest.mark.slow
-def test_study_confirms_the_fold_by_simulation_and_writes_the_report(desync_problem, tmp_path):
+def test_study_locates_each_edge_on_the_full_system_and_writes_the_report(desync_problem, tmp_path):
     settings = StudySettings(family_couplings=(0.0, 1.0), family_fractions=(0.5, 1.0), grid=5,
-                             two_parameter=True, floquet=None)
+                             two_parameter=True, floquet=None, orbits=None, harmonics=3, law_parameter_span=0.05)
     study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, evaluator=FastPairs(),
                       trajectory=lambda p, l: FastEvaluator(p, flag_quenching=False).trajectory(l))
     assert not study.notes, study.notes
-    fold = next(c for c in study.critical if c.parameter == "k" and c.locked_below)
-    assert fold.confirmation is not None and fold.confirmation.confirmed, fold.confirmation
-    assert fold.confirmation.below.verdict == "synchronised" and fold.confirmation.above.verdict == "unlocked"
+    (regimes,) = [m for m in study.regimes if m.parameter == "k"]
+    assert [str(r.regime) for r in regimes.regions] == ["phase_locked", "drifting", "libration", "phase_locked"]
+    fold = next(c for c in study.critical if c.parameter == "k" and c.edge.kind == "fold")
+    assert fold.search.below == "locked" and fold.search.above == "drifting"
+    # The full system's own edge lies within a few per cent of the averaged fold (0.016322).
+    assert fold.full_system == pytest.approx(0.01686, rel=0.01)
+    hopf = next(c for c in study.critical if c.parameter == "k" and c.edge.kind == "hopf")
+    assert hopf.search is None and math.isnan(hopf.full_system)  # orbits=None: no torus search
     assert study.curves and {curve.kind for curve in study.curves} >= {"fold"}
     assert study.contours is not None and np.isfinite(study.contours.component("R0")).any()
+    assert study.harmonic_balance is not None and study.harmonic_balance.convergence[-1].converged
     report = write_report(tmp_path, desync_problem, [study], title="test report")
     text = report.path.read_text(encoding="utf-8")
-    assert f"{fold.value:.6g}" in text and "synchronisation is lost" in text
+    assert f"{fold.predicted:.8g}" in text and f"{fold.full_system:.6g}" in text and "libration" in text
     for figure in report.figures:
         image = matplotlib.image.imread(figure)
         assert image.shape[0] > 200 and image.shape[1] > 300
         assert f"]({figure.name})" in text
     record = analysis_record(study, run_id="run-1", source="cli", report=report.path)
     check_record("/analysis", record, ANALYSIS_CHANNELS)
-    assert record["critical_values"][0]["parameter"] in ("k", "c")
+    (k_regions,) = [r for r in record["regions"] if r["parameter"] == "k"]
+    assert [r["regime"] for r in k_regions["regions"]][:3] == ["phase_locked", "drifting", "libration"]
+    assert {"predicted", "full_system", "below", "above", "method"} <= set(record["critical_values"][0])
+    assert record["cycles"] and record["warnings"] is not None
 
 
 def test_bifurcation_figure_has_labelled_axes_and_a_legend(desync_k):
@@ -120,7 +124,8 @@ def test_a_failed_stage_is_data_in_the_study_the_report_and_the_record(desync_pr
     def no_kernel(problem, candidate):
         raise CrystalboxError("no simulation kernel in this test")
 
-    settings = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None)
+    settings = StudySettings(family_couplings=(), family_fractions=(), grid=0, two_parameter=False, floquet=None,
+                             cycles=None, harmonics=0)
     study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, trajectory=no_kernel)
     by_stage = {s.stage: s for s in study.stages}
     failed = by_stage[Stage.KURAMOTO]

@@ -1,0 +1,115 @@
+"""Regimes from all attractors, against direct integration of the averaged system; the
+``analyze --continue`` contract (regions, thresholds, cycle points, criticality)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from analysis.branches import PointKind, SpecialPoint
+from analysis.continuation import CRYSTALBOX
+from analysis.frame import rotating_frame
+from analysis.parameter_study import study_parameter
+from analysis.regimes import Regime, StableSegment, regime_map
+from workers import LocalEvaluator
+
+from .conftest import law
+
+
+@pytest.fixture(scope="module")
+def desync_study(desync_problem):
+    """−k·ẋ0 on the desync preset over k ∈ [0, 0.2]: ``analyze --continue k --range 0:0.2`` on the kernel."""
+    return study_parameter(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), "k", (0.0, 0.2),
+                           engine=CRYSTALBOX, evaluator=LocalEvaluator())
+
+
+def _settles_on(problem, value: float, start_polar) -> str:
+    """What the averaged system does at k = value, integrated in the frame of oscillator 1 (no continuation).
+
+    ``equilibrium`` when the field has died out, else ``libration`` or ``rotation`` by
+    whether arg z0 slips by 2π over the last 3000 time units.
+    """
+    candidate = law(problem, "-k*xdot0", k=value)
+    frame = rotating_frame(problem, candidate, reference=1)
+    solution = solve_ivp(lambda t, y: frame.system.vector_field(y), (0.0, 9000.0), frame.from_polar(start_polar),
+                         method="LSODA", rtol=1e-9, atol=1e-11, dense_output=True)
+    times = np.linspace(6000.0, 9000.0, 6001)
+    states = solution.sol(times).T
+    if np.max(np.abs(frame.system.vector_field(states[-1]))) < 1e-7:
+        return "equilibrium"
+    phase = np.unwrap(np.arctan2(states[:, 2], states[:, 1]))
+    return "rotation" if abs(phase[-1] - phase[0]) > 2 * math.pi else "libration"
+
+
+@pytest.mark.slow
+def test_the_desync_window_is_bounded_by_the_fold_and_the_cycle_end(desync_study, desync_problem):
+    regions = desync_study.regimes.regions
+    assert [str(r.regime) for r in regions] == ["phase_locked", "drifting", "libration", "phase_locked"]
+    fold, cycle_end, hopf = (edge.point for edge in desync_study.regimes.edges)
+    assert fold.kind is PointKind.FOLD and fold.value == pytest.approx(0.01632158568, abs=1e-9)
+    assert cycle_end.kind is PointKind.CYCLE_END and 0.0275 < cycle_end.value < 0.0285
+    assert hopf.kind is PointKind.HOPF and hopf.value == pytest.approx(0.0311938767, abs=1e-9)
+    assert hopf.criticality == "super"  # not the window's edge: a stable libration is born below it
+    # Independent: integrate the averaged equations in the middle of every region.
+    start = np.array([1.9, 1.9, 0.3])
+    expected = {"phase_locked": "equilibrium", "drifting": "rotation", "libration": "libration"}
+    for region in regions:
+        middle = 0.5 * (region.low + min(region.high, 0.05))
+        assert _settles_on(desync_problem, middle, start) == expected[str(region.regime)], region
+    # Just either side of the cycle end (1 %): rotation below, libration above.
+    assert _settles_on(desync_problem, 0.99 * cycle_end.value, start) == "rotation"
+    assert _settles_on(desync_problem, 1.01 * cycle_end.value, start) == "libration"
+
+
+@pytest.mark.slow
+def test_continue_json_has_regions_cycle_points_and_criticality(desync_study):
+    data = json.loads(json.dumps(desync_study.to_json(), allow_nan=False))
+    assert {"parameter", "bounds", "state_names", "branches", "special_points", "regions", "thresholds", "cycles",
+            "warnings", "notes"} <= set(data)
+    assert [r["regime"] for r in data["regions"]] == ["phase_locked", "drifting", "libration", "phase_locked"]
+    assert data["regions"][1]["from"] == pytest.approx(0.01632158568, abs=1e-9)
+    kinds = {p["kind"] for p in data["special_points"]}
+    assert {"fold", "hopf", "endpoint", "cycle_end"} <= kinds
+    (hopf,) = [p for p in data["special_points"] if p["kind"] == "hopf"]
+    assert hopf["criticality"] == "super" and hopf["lyapunov"] < 0
+    psi = data["state_names"].index("psi1")
+    assert all(-math.pi < p["state"][psi] <= math.pi for p in data["special_points"])
+    assert all(-math.pi < row[psi] <= math.pi for branch in data["branches"] for row in branch["states"])
+    (edge,) = [t for t in data["thresholds"] if t["kind"] == "cycle_end"]
+    assert edge["below"] == "drifting" and edge["above"] == "libration"
+    assert edge["full_system_below"] == "drifting" and edge["full_system_above"] == "locked"
+    assert {"predicted", "full_system", "below", "above", "method"} <= set(edge)
+    assert any("averaging predicts" in note for note in data["notes"])
+
+
+def test_regions_list_coexisting_attractors_and_edges_snap_to_points():
+    segments = [StableSegment(low=0.0, high=0.4, regime=Regime.PHASE_LOCKED),
+                StableSegment(low=0.3, high=1.0, regime=Regime.DRIFTING)]
+    fold = SpecialPoint(kind=PointKind.FOLD, parameter="k", value=0.4, state=(1.0, 1.0, 0.0), located=True,
+                        bracket=(0.39, 0.41), residual=0.0, eigenvalues=(), branch=0, meaning="fold")
+    result = regime_map("k", (0.0, 1.0), segments, [fold], samples=101)
+    assert [(r.regime, r.attractors) for r in result.regions] == [
+        (Regime.PHASE_LOCKED, (Regime.PHASE_LOCKED, Regime.DRIFTING)), (Regime.DRIFTING, (Regime.DRIFTING,))]
+    (edge,) = result.edges
+    assert edge.value == 0.4 and edge.point is fold and edge.kind == "fold"
+    assert result.regime_at(0.2) is Regime.PHASE_LOCKED and result.regime_at(0.9) is Regime.DRIFTING
+
+
+@pytest.mark.slow
+def test_the_full_system_decides_each_edge_of_the_desync_window(desync_study):
+    """Bisection on the compiled kernel for the fold and the cycle end, the orbit's torus for the Hopf point."""
+    by_kind = {entry.edge.kind: entry for entry in desync_study.thresholds}
+    fold, end, hopf = by_kind["fold"], by_kind["cycle_end"], by_kind["hopf"]
+    assert fold.search.below == "locked" and fold.search.above == "drifting"
+    assert fold.full_system == pytest.approx(0.0168, rel=0.01)  # the full system's fold of cycles is at 0.01685
+    assert end.search.below == "drifting" and end.search.above == "locked"
+    assert end.full_system == pytest.approx(0.0273, rel=0.01)
+    bracket = end.search.bracket
+    assert bracket[1] - bracket[0] <= 1.01e-3 * end.full_system
+    assert "Neimark" in hopf.method and hopf.full_system == pytest.approx(0.02997, abs=2e-4)
+    # The three edges keep their order on the full system: the window is (fold, cycle end).
+    assert fold.full_system < end.full_system < hopf.full_system < hopf.predicted
