@@ -213,6 +213,11 @@ class HarmonicBalanceResult:
         theta = self.frequency * np.asarray(times, dtype=float)
         return self.coefficients @ _basis(theta, self.harmonics)[0].T
 
+    def state_at(self, time: float = 0.0) -> np.ndarray:
+        """The network state ``(x, ẋ)`` of the series at ``time`` (length 2N), e.g. to start shooting from."""
+        value, first, _ = _basis(np.array([self.frequency * float(time)]), self.harmonics)
+        return np.concatenate((self.coefficients @ value[0], self.frequency * (self.coefficients @ first[0])))
+
     def to_json(self) -> dict:
         """Plain data (non-finite numbers as in :func:`crystalbox.records.json_number`)."""
         number = json_number

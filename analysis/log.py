@@ -105,6 +105,9 @@ SCHEMA: Mapping[str, Any] = {
         "harmonic_balance": {"type": ["object", "null"],
                              "properties": {"convergence": {"type": "array", "items": {"type": "object"}},
                                             "branch": {"type": ["object", "null"]}}},
+        "orbit": {"type": ["object", "null"],
+                  "description": "analysis.orbits.OrbitBranch.to_json(): the full system's periodic orbit continued "
+                                 "in the law parameter where first-order averaging does not see it"},
         "warnings": {"type": "array", "items": {"type": "string"}},
         "notes": {"type": "array", "items": {"type": "string"}},
         "floquet": {"type": ["object", "null"], "required": ["verdict"],

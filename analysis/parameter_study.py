@@ -24,12 +24,12 @@ from __future__ import annotations
 import logging
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from crystalbox import ConfigError, ControlLaw, CrystalboxError, Problem
-from crystalbox.evaluator import Evaluator
+from crystalbox.evaluator import Evaluator, evaluate_pairs
 from crystalbox.records import json_number
 
 from .arclength import ContinuationProblem
@@ -38,7 +38,8 @@ from .branches import ContinuationResult, PointKind, SpecialPoint, wrapped
 from .cycles import CycleBranch, CycleSettings, continue_cycle
 from .engine import Engine, continue_equilibria
 from .harmonic_balance import HarmonicBalanceResult, HarmonicBranch, continue_harmonic_balance, harmonic_convergence
-from .orbits import OrbitSettings, continue_orbit
+from .floquet import floquet
+from .orbits import OrbitBranch, OrbitSettings, continue_orbit
 from .parameters import (
     GAIN,
     ContinuationParameter,
@@ -50,7 +51,15 @@ from .parameters import (
     parameter_names,
 )
 from .regimes import Edge, Regime, RegimeMap, Region, StableSegment, equilibrium_segments, regime_map, trivial_segments
-from .thresholds import FullRegime, Threshold, ThresholdSearch, ThresholdSettings, locate_thresholds
+from .thresholds import (
+    FullRegime,
+    Threshold,
+    ThresholdSearch,
+    ThresholdSettings,
+    full_regime,
+    locate_thresholds,
+    searched,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -174,14 +183,19 @@ def averaging_sees(problem: Problem, polar: ContinuationProblem, *, tolerance: f
     A law whose first harmonic vanishes on every orbit (cos ẋ1: cos of a sinusoid has
     even harmonics only) keeps its gain as a symbol of the quadrature integrands, but the
     averages do not change with it: ``|∂F/∂p|`` at the probe states is rounding noise.
+    Where no probe state gives finite numbers the answer is True (not proven blind).
     """
     value = polar.parameter.value
+    judged = False
     for state in probe_states(polar.system, problem):
-        derivative = polar.derivative(state, value)
-        scale = max(1.0, float(np.nanmax(np.abs(polar.field(state, value)))))
-        if np.nanmax(np.abs(derivative)) > tolerance * scale:
+        derivative, field = polar.derivative(state, value), polar.field(state, value)
+        if not (np.all(np.isfinite(derivative)) and np.all(np.isfinite(field))):
+            continue
+        judged = True
+        if np.max(np.abs(derivative)) > tolerance * max(1.0, float(np.max(np.abs(field)))):
             return True
-    return False
+    # Blindness is claimed only on finite evidence.
+    return not judged
 
 
 def quench_amplitudes(problem: Problem) -> np.ndarray:
@@ -337,6 +351,73 @@ def harmonic_regimes(parameter: str, bounds: tuple[float, float], branch: Harmon
     return RegimeMap(parameter=parameter, bounds=bounds, regions=regions, edges=(edge,))
 
 
+def orbit_regimes(name: str, bounds: tuple[float, float], branch: OrbitBranch) -> RegimeMap | None:
+    """The regimes the full system's periodic orbit decides: phase-locked where it is stable.
+
+    Where the continued orbit is unstable or absent the pair is taken to drift (an unstable
+    orbit leaves a torus or a rotation, which the threshold search on direct simulations
+    then tells apart); the edges are the orbit's folds, tori and period doublings. None
+    when the orbit is nowhere stable.
+    """
+    if not any(point.stable for point in branch.points):
+        return None  # an unstable orbit says what does not attract, not what does
+    points = [SpecialPoint(kind=PointKind(str(p.kind)), parameter=name, value=p.value, state=(), located=p.located,
+                           bracket=tuple(p.bracket), residual=math.nan, eigenvalues=(), branch=-1, meaning=p.meaning)
+              for p in branch.special_points]
+    segments: list[StableSegment] = []
+    for a, b in zip(branch.points, branch.points[1:]):
+        if a.stable and b.stable:
+            segments.append(StableSegment(low=min(a.value, b.value), high=max(a.value, b.value),
+                                          regime=Regime.PHASE_LOCKED))
+        elif a.stable or b.stable:
+            kept = a.value if a.stable else b.value
+            gap = abs(b.value - a.value)
+            # The point located between these two orbits: its bracket is their two values
+            # (at a fold of cycles the point itself lies beyond both: the parameter turns).
+            pair = sorted((a.value, b.value))
+            near = next((p for p in points if np.allclose(p.bracket, pair, rtol=1e-12, atol=1e-15)), None)
+            if near is None:
+                near = min(points, default=None, key=lambda p: abs(p.value - kept))
+            if near is not None and (np.allclose(near.bracket, pair, rtol=1e-12, atol=1e-15)
+                                     or abs(near.value - kept) <= 2.0 * gap + 1e-12):
+                segments.append(StableSegment(low=min(kept, near.value), high=max(kept, near.value),
+                                              regime=Regime.PHASE_LOCKED))
+    return regime_map(name, bounds, segments, points)
+
+
+def scanned_thresholds(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float],
+                       evaluator: Evaluator, settings: ThresholdSettings, *, samples: int = 11,
+                       why: str = "") -> tuple[ThresholdEntry, ...]:
+    """The full system's critical values of a parameter nothing predicts: a scan, then k-section.
+
+    ``samples`` direct simulations equally spaced over ``bounds`` (one batch); each change of
+    regime between neighbours is then located as :func:`thresholds_of` does, next to their
+    midpoint. The entries' ``predicted`` is NaN: no method predicted them (``why`` says why).
+    """
+    grid = np.linspace(bounds[0], bounds[1], samples)
+    pairs = [searched(apply_parameter(problem, law, name, float(v))[0], settings) for v in grid]
+    laws = [apply_parameter(problem, law, name, float(v))[1] for v in grid]
+    evaluations = evaluate_pairs(evaluator, list(zip(pairs, laws, strict=True)))
+    regimes = [full_regime(e, p) for e, p in zip(evaluations, pairs, strict=True)]
+    searches = []
+    for (a, b), (ra, rb) in zip(zip(grid, grid[1:]), zip(regimes, regimes[1:])):
+        if ra is not rb and FullRegime.FAILED not in (ra, rb):
+            searches.append((ra, rb, ThresholdSearch(predicted=0.5 * (a + b), lower_regime=ra, upper_regime=rb)))
+    if not searches:
+        return ()
+    found = locate_thresholds([s for *_, s in searches], lambda v: apply_parameter(problem, law, name, v),
+                              evaluator, replace(settings, absolute_scale=1.25 * float(grid[1] - grid[0])))
+    seen = {FullRegime.LOCKED: Regime.PHASE_LOCKED, FullRegime.DRIFTING: Regime.DRIFTING,
+            FullRegime.QUENCHED: Regime.QUENCHED}
+    method = (f"no prediction{f' ({why})' if why else ''}: direct simulations at {samples} values over "
+              f"[{bounds[0]:.4g}, {bounds[1]:.4g}], then ")
+    return tuple(
+        ThresholdEntry(parameter=name, edge=Edge(value=math.nan, below=seen[ra], above=seen[rb], point=None,
+                                                 located=False, cause="direct_scan"),
+                       full_system=threshold.full_system, method=method + threshold.method, search=threshold)
+        for (ra, rb, _), threshold in zip(searches, found, strict=True))
+
+
 def orbit_torus(problem: Problem, law: ControlLaw, regimes: RegimeMap,
                 settings: OrbitSettings = OrbitSettings()) -> TorusFunction:
     """A :data:`TorusFunction` that continues the full system's periodic orbit to its Neimark–Sacker point.
@@ -477,13 +558,14 @@ def study_parameter(
         system, parameter = continuation_parameter(problem, law, name)
     except ConfigError as blind:
         return _blind_study(problem, law, name, (low, high), str(blind), evaluator=evaluator,
-                            threshold_settings=threshold_settings, harmonics=harmonics, warnings=warnings)
+                            threshold_settings=threshold_settings, harmonics=harmonics,
+                            orbit_settings=orbit_settings, warnings=warnings)
     polar = ContinuationProblem(system=system, parameter=parameter, bounds=(low, high))
     if not averaging_sees(problem, polar):
         return _blind_study(problem, law, name, (low, high),
                             f"the averages do not change with {name} (|∂F/∂{name}| is rounding noise)",
                             evaluator=evaluator, threshold_settings=threshold_settings, harmonics=harmonics,
-                            warnings=warnings)
+                            orbit_settings=orbit_settings, warnings=warnings)
     result = continue_equilibria(polar, engine=engine)
     family = cycles_of(problem, law, polar, result, cycle_settings)
     cycles, notes = family.cycles, list(family.notes)
@@ -506,17 +588,72 @@ _DECIDES = ("averaging predicts, the full system decides: each threshold's full_
             "where its periodic orbit loses stability)")
 
 
+def blind_regimes(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float], harmonics: int,
+                  orbit_settings: OrbitSettings | None, *, harmonic: HarmonicStudy | None = None
+                  ) -> tuple[HarmonicStudy | None, OrbitBranch | None, RegimeMap | None, tuple[str, ...]]:
+    """The regimes of a parameter first-order averaging does not see, from the full system's locked orbit.
+
+    The harmonic balance (its convergence in H, its continuation to the fold where the
+    orbit ceases to exist) is the cheap, explainable step; the periodic orbit continued by
+    shooting decides stability, so its regimes are used where it could be computed. The
+    orbit is continued from the nominal value over the part of ``bounds`` below it (and
+    above it when the nominal lies below the bounds). Returns the harmonic study, the
+    orbit branch, the regimes and notes; ``harmonic``, if given, is a harmonic study already made.
+    """
+    notes = []
+    if harmonic is None and harmonics:
+        harmonic = harmonic_study(problem, law, name, bounds, harmonics, True)
+    if harmonic is not None and not harmonic.convergence[-1].converged:
+        notes.append(f"harmonic balance: no locked orbit at the nominal {name}: {harmonic.convergence[-1].message}")
+    if harmonic is not None and harmonic.branch is not None:
+        fold = harmonic.branch.threshold
+        notes.append(f"harmonic balance (H = {harmonic.branch.harmonics}): " + (
+            f"the locked orbit ceases to exist at a fold at {name} = {fold:.6g}" if fold is not None else
+            f"no fold of the locked orbit ({harmonic.branch.message}); harmonic balance does not decide stability"))
+    orbit = None
+    regimes = None
+    if orbit_settings is not None:
+        nominal = nominal_value(problem, law, name)
+        reach = (min(bounds[0], nominal), nominal) if nominal > bounds[0] else (nominal, max(bounds[1], nominal))
+        try:
+            # From the harmonic balance's orbit shooting starts next to a weakly attracting
+            # orbit that the network's own initial state approaches too slowly.
+            start = None
+            if harmonic is not None and harmonic.convergence[-1].converged:
+                start = floquet(problem, law, orbit_settings.start, start=harmonic.convergence[-1].state_at(0.0))
+                start = start if start.converged else None
+            orbit = continue_orbit(problem, law, name, reach, orbit_settings, start=start)
+        except (ConfigError, *_ERRORS) as error:
+            notes.append(f"the full system's periodic orbit could not be continued in {name}: {error}")
+        else:
+            notes.append(f"the full system's periodic orbit continued in {name} over [{reach[0]:.4g}, "
+                         f"{reach[1]:.4g}]: {orbit.message}")
+            if orbit.points and not any(point.stable for point in orbit.points):
+                notes.append("that orbit is unstable at every point (Floquet multipliers outside the unit circle): "
+                             "what attracts is not a periodic orbit (a torus, on which the pair may still share "
+                             "one mean frequency, or drifting), so it decides no regime; direct simulations do")
+            covered = (max(bounds[0], reach[0]), min(bounds[1], reach[1]))
+            if covered[0] < covered[1]:
+                regimes = orbit_regimes(name, covered, orbit)
+    if regimes is None and harmonic is not None and harmonic.branch is not None:
+        regimes = harmonic_regimes(name, bounds, harmonic.branch)
+    return harmonic, orbit, regimes, tuple(notes)
+
+
 def _blind_study(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float], why: str, *,
                  evaluator: Evaluator | None, threshold_settings: ThresholdSettings, harmonics: int,
-                 warnings: Sequence[str]) -> ParameterStudy:
-    """The parameter the averaged equations do not see: harmonic balance of the full system instead."""
-    notes = [f"first-order averaging does not depend on {name} ({why}): the regimes come from the harmonic "
-             "balance of the full system's locked orbit, continued in it"]
-    harmonic = harmonic_study(problem, law, name, bounds, max(harmonics, 1), True) if harmonics else None
-    regimes = None if harmonic is None or harmonic.branch is None else harmonic_regimes(name, bounds, harmonic.branch)
-    if harmonic is not None and not harmonic.convergence[-1].converged:
-        notes.append(f"no locked orbit at the nominal {name}: {harmonic.convergence[-1].message}")
-    thresholds = () if regimes is None else thresholds_of(problem, law, regimes, evaluator, threshold_settings)
+                 orbit_settings: OrbitSettings | None, warnings: Sequence[str]) -> ParameterStudy:
+    """The parameter the averaged equations do not see: the full system's locked orbit instead."""
+    harmonic, _, regimes, found = blind_regimes(problem, law, name, bounds, harmonics, orbit_settings)
+    notes = [f"first-order averaging does not depend on {name} ({why}): the regimes come from the full "
+             "system's locked orbit (harmonic balance, and its Floquet multipliers by shooting)", *found]
+    if regimes is not None:
+        thresholds = thresholds_of(problem, law, regimes, evaluator, threshold_settings)
+    elif evaluator is not None:
+        thresholds = scanned_thresholds(problem, law, name, bounds, evaluator, threshold_settings,
+                                        why="neither averaging nor the full system's periodic orbit decides it")
+    else:
+        thresholds = ()
     notes.append(_DECIDES)
     return ParameterStudy(parameter=name, bounds=bounds, continuation=None, cycles=(), regimes=regimes,
                           thresholds=thresholds, harmonic=harmonic, warnings=tuple(warnings), notes=tuple(notes))

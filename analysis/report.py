@@ -251,6 +251,7 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
     lines += _critical_lines(study)
     lines += _cycle_lines(study)
     lines += _harmonic_lines(study)
+    lines += _orbit_lines(study)
     points = [p for r in (study.law_continuation, study.coupling_continuation) if r is not None
               for p in r.special_points]
     if points:
@@ -326,7 +327,8 @@ def _critical_lines(study: LawStudy) -> list[str]:
         seen = ""
         if entry.search is not None and entry.search.below is not None:
             seen = f" (full system: {entry.search.below} → {entry.search.above})"
-        lines.append(f"| {_label(entry.parameter)} | {entry.predicted:.8g} | {entry.edge.kind} | "
+        predicted = f"{entry.predicted:.8g}" if math.isfinite(entry.predicted) else "— (none)"
+        lines.append(f"| {_label(entry.parameter)} | {predicted} | {entry.edge.kind} | "
                      f"{entry.edge.below} → {entry.edge.above} | {_full_value(entry)}{seen} | {relative} | "
                      f"{entry.method} |")
     return lines + [""]
@@ -377,9 +379,21 @@ def _harmonic_lines(study: LawStudy) -> list[str]:
     return lines + [""]
 
 
+def _orbit_lines(study: LawStudy) -> list[str]:
+    orbit = study.orbit
+    if orbit is None:
+        return []
+    lines = [f"- the full system's periodic orbit continued in {_label(orbit.parameter)} (shooting, Floquet "
+             f"multipliers; first-order averaging does not see this law): {len(orbit.points)} orbits; {orbit.message}"]
+    for point in orbit.special_points:
+        lines.append(f"  - {point.kind} at {_label(orbit.parameter)} = {point.value:.8g}"
+                     f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+    return lines + [""]
+
+
 def _summary(study: LawStudy) -> tuple[str, str, str, str, str]:
     values = "; ".join(
-        f"{_label(p.parameter)}* = {p.predicted:.4g}"
+        f"{_label(p.parameter)}* = " + (f"{p.predicted:.4g}" if math.isfinite(p.predicted) else "(no prediction)")
         + (f" → {p.full_system:.4g}" if math.isfinite(p.full_system) else (" ✗" if p.search is not None else ""))
         for p in study.critical
     ) or "none"
@@ -541,6 +555,8 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
     if harmonic is not None:
         record["harmonic_balance"] = {"convergence": [r.to_json() for r in harmonic.convergence],
                                       "branch": None if harmonic.branch is None else harmonic.branch.to_json()}
+    if study.orbit is not None:
+        record["orbit"] = study.orbit.to_json()
     record["warnings"] = [] if analysis is None else list(analysis.warnings)
     record["notes"] = list(study.notes) + [note for family in study.cycles for note in family.notes]
     if study.floquet is not None:

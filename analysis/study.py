@@ -63,18 +63,20 @@ from .cycles import CycleSettings
 from .engine import Engine, continue_equilibria
 from .floquet import FloquetResult, FloquetSettings, floquet
 from .network import OrderParameterComparison, compare_order_parameter
-from .orbits import OrbitSettings
+from .orbits import OrbitBranch, OrbitSettings
 from .parameter_study import (
     SETTLED_SEARCH,
     CycleFamily,
-    averaging_sees,
     HarmonicStudy,
     ThresholdEntry,
+    averaging_sees,
+    blind_regimes,
     cycles_of,
     harmonic_regimes,
     harmonic_study,
     orbit_torus,
     regimes_of,
+    scanned_thresholds,
     thresholds_of,
 )
 from .parameters import GAIN, continuation_parameters
@@ -236,6 +238,7 @@ class Stage(enum.StrEnum):
     CYCLES = "cycles"  # the averaged system's cycles from its Hopf points
     REGIMES = "regimes"  # locked, libration, drifting, quenched over each parameter's range
     HARMONIC_BALANCE = "harmonic_balance"
+    ORBITS = "orbits"  # the full system's periodic orbit continued where averaging does not see the law
     THRESHOLDS = "thresholds"  # the full system's own critical values by direct simulations
     FLOQUET = "floquet"
     KURAMOTO = "kuramoto"
@@ -380,6 +383,12 @@ class LawStudy:
     @property
     def harmonic_balance(self) -> HarmonicStudy | None:
         return self._value(Stage.HARMONIC_BALANCE)
+
+    @property
+    def orbit(self) -> OrbitBranch | None:
+        """The full system's periodic orbit continued in the law parameter (where averaging is blind to it)."""
+        value = self._value(Stage.ORBITS)
+        return None if value is None else value[1]
 
     @property
     def floquet(self) -> FloquetResult | None:
@@ -574,7 +583,7 @@ def study_law(
         return continue_equilibria(continued, engine=settings.engine)
 
     law_title = f"continuation in {parameter} over [{law_bounds[0]:.4g}, {law_bounds[1]:.4g}]"
-    if law_parameter is not None and not averaging_sees(problem, ContinuationProblem(
+    if law_parameter is not None and not _sees(problem, ContinuationProblem(
             system=system, parameter=law_parameter, bounds=law_bounds)):
         # cos ẋ1: the gain stays a symbol of the quadrature, but the averages do not change with it.
         law_parameter, unusable = None, (f"the averaged equations do not change with {parameter} (the law's "
@@ -620,16 +629,26 @@ def study_law(
                                                cycles_by_parameter.get(result.parameter, ()))
                                     for p, bounds, result in continued)).value or ()
 
+    blind = law_result is None and law_parameter is None and problem.network.size >= 2
     if settings.harmonics and problem.network.size >= 2:
-        # The cheap step between averaging and the full orbit; it predicts the critical
-        # value where first-order averaging cannot see the law parameter (cos ẋ1).
-        blind = law_result is None and law_parameter is None
+        # The cheap step between averaging and the full orbit; where first-order averaging
+        # cannot see the law parameter (cos ẋ1) it is continued to its fold.
         title = (f"harmonic balance of the locked orbit (1 to {settings.harmonics} harmonics)"
                  + (f" and its continuation in {parameter}" if blind else ""))
-        balanced = stage(Stage.HARMONIC_BALANCE, title,
-                         lambda: harmonic_study(problem, law, parameter, law_bounds, settings.harmonics, blind))
-        if balanced.ok and balanced.value.branch is not None:
-            harmonic_map = harmonic_regimes(parameter, law_bounds, balanced.value.branch)
+        stage(Stage.HARMONIC_BALANCE, title,
+              lambda: harmonic_study(problem, law, parameter, law_bounds, settings.harmonics, blind))
+    if blind:
+        # The full system's periodic orbit decides stability where averaging is blind.
+        balanced = next((s.value for s in stages if s.stage is Stage.HARMONIC_BALANCE and s.ok), None)
+        harmonic_branch = None if balanced is None else balanced.branch
+        if settings.orbits is not None:
+            orbit = stage(Stage.ORBITS, f"the full system's periodic orbit continued in {parameter}",
+                          lambda: blind_regimes(problem, law, parameter, law_bounds, 0, settings.orbits,
+                                                harmonic=balanced)).value
+            if orbit is not None and orbit[2] is not None:
+                maps.append(orbit[2])
+        if not any(m.parameter == parameter for m in maps) and harmonic_branch is not None:
+            harmonic_map = harmonic_regimes(parameter, law_bounds, harmonic_branch)
             if harmonic_map is not None:
                 maps.append(harmonic_map)
 
@@ -672,6 +691,15 @@ def study_law(
                                                                  orbit_torus(problem, law, m, settings.orbits))))
         if located.ok:
             critical = located.value
+    if (blind and evaluator is not None and settings.thresholds is not None
+            and not any(m.parameter == parameter for m in maps)):
+        scanned = stage(Stage.THRESHOLDS, f"a scan of direct simulations in {parameter} (nothing predicts its "
+                        "critical values)",
+                        lambda: scanned_thresholds(problem, law, parameter, law_bounds, evaluator, settings.thresholds,
+                                                   why="neither averaging nor the full system's periodic orbit "
+                                                       "decides it"))
+        if scanned.ok:
+            critical = critical + scanned.value
 
     if settings.floquet is not None:
         stage(Stage.FLOQUET, "Floquet multipliers of the full system by shooting",
@@ -680,6 +708,14 @@ def study_law(
         stage(Stage.KURAMOTO, "Kuramoto order parameter, controlled and uncontrolled",
               lambda: _kuramoto(problem, law, trajectory))
     return done(critical)
+
+
+def _sees(problem: Problem, polar: ContinuationProblem) -> bool:
+    """:func:`~analysis.parameter_study.averaging_sees`, True where it cannot tell (a numerical error)."""
+    try:
+        return averaging_sees(problem, polar)
+    except (CrystalboxError, ValueError, ArithmeticError, np.linalg.LinAlgError):
+        return True
 
 
 def _curves(system, law_parameter, zoom, law_result: ContinuationResult, coupling, coupling_bounds,

@@ -14,6 +14,7 @@ from analysis.branches import PointKind, SpecialPoint
 from analysis.continuation import CRYSTALBOX
 from analysis.frame import rotating_frame
 from analysis.parameter_study import study_parameter
+from analysis.orbits import OrbitSettings
 from analysis.regimes import Regime, StableSegment, regime_map
 from workers import LocalEvaluator
 
@@ -113,3 +114,22 @@ def test_the_full_system_decides_each_edge_of_the_desync_window(desync_study):
     assert "Neimark" in hopf.method and hopf.full_system == pytest.approx(0.02997, abs=2e-4)
     # The three edges keep their order on the full system: the window is (fold, cycle end).
     assert fold.full_system < end.full_system < hopf.full_system < hopf.predicted
+
+
+@pytest.mark.slow
+def test_a_law_averaging_cannot_see_gets_its_critical_gain_from_the_full_systems_orbit(sync_problem):
+    """cos ẋ1 (first harmonic zero on every orbit): harmonic balance and the full orbit predict, simulations decide."""
+    study = study_parameter(sync_problem, law(sync_problem, "cos(xdot1)"), "gamma", (0.3, 1.0), engine=CRYSTALBOX,
+                            evaluator=LocalEvaluator(), orbit_settings=OrbitSettings(rtol=1e-9, atol=1e-10),
+                            harmonics=7)
+    assert study.continuation is None and any("does not depend on gamma" in note for note in study.notes)
+    frequencies = [h.frequency for h in study.harmonic.convergence]
+    assert frequencies[-1] == pytest.approx(1.35738, abs=2e-5)  # the full system's locked frequency
+    assert abs(frequencies[0] - 1.35738) > 0.01  # one harmonic (first order) does not get it
+    (entry,) = study.thresholds
+    assert entry.edge.kind == "cycle_fold" and entry.predicted == pytest.approx(0.48943, abs=1e-4)
+    assert (entry.edge.below, entry.edge.above) == ("drifting", "phase_locked")
+    assert entry.search.below == "drifting" and entry.search.above == "locked"
+    assert entry.full_system == pytest.approx(entry.predicted, rel=2e-3)
+    data = json.loads(json.dumps(study.to_json(), allow_nan=False))
+    assert data["harmonic_balance"]["branch"]["folds"] and data["regions"][-1]["regime"] == "phase_locked"
