@@ -672,7 +672,9 @@ def study_law(
         if settings.two_parameter:
             stage(Stage.CURVES, f"two-parameter continuation of the folds and Hopf points in (c, {parameter})",
                   lambda: _curves(system, law_parameter, zoom, law_result, coupling, coupling_bounds,
-                                  coupling_result, settings.continuation))
+                                  [(law_parameter.value, coupling_result)] + [
+                                      s.value for s in stages if s.stage is Stage.COUPLING_FAMILY and s.ok],
+                                  settings.continuation))
         if settings.grid:
             stage(Stage.CONTOURS, f"contours over the (c, {parameter}) plane",
                   lambda: contour_data(problem, law, (COUPLING, np.linspace(*coupling_bounds, settings.grid)),
@@ -719,36 +721,50 @@ def _sees(problem: Problem, polar: ContinuationProblem) -> bool:
 
 
 def _curves(system, law_parameter, zoom, law_result: ContinuationResult, coupling, coupling_bounds,
-            coupling_result: ContinuationResult | None, settings: ContinuationSettings) -> tuple[Curve, ...]:
-    """Fold and Hopf curves in the (c, law parameter) plane from the points of both continuations.
+            coupling_results: Sequence[tuple[float, ContinuationResult | None]],
+            settings: ContinuationSettings) -> tuple[Curve, ...]:
+    """Fold and Hopf curves in the (c, law parameter) plane from the points of every continuation.
 
-    A point of the continuation in c that lies on a curve already traced (within a
-    thousandth of the plane) adds nothing; the others seed curves of their own, so that a
-    fold met only at another coupling is drawn too.
+    The law parameter's own points seed curves first; then each fold or Hopf point of a
+    continuation in c (at the nominal law parameter and at each family value) that no
+    curve passes through (within a thousandth of the plane) seeds one of its own, so that a
+    fold met only at another value of the law parameter is drawn too.
     """
     one = ContinuationProblem(system=system, parameter=law_parameter, bounds=zoom)
     curves = list(curves_of(one, [p for p in law_result.special_points if zoom[0] <= p.value <= zoom[1]],
                             coupling, coupling_bounds, settings))
-    if coupling_result is None:
-        return tuple(curves)
     width = np.array([coupling_bounds[1] - coupling_bounds[0], zoom[1] - zoom[0]])
-    seeds = []
-    for point in coupling_result.special_points:
-        if point.kind not in (PointKind.FOLD, PointKind.HOPF) or not point.located:
+
+    def passes(curve: Curve, here: np.ndarray) -> bool:
+        """Whether the curve's polyline (in the plane scaled to unit width) passes within 1e-2 of ``here``."""
+        columns = [curve.parameters.index(coupling.name), curve.parameters.index(law_parameter.name)]
+        line = curve.values[:, columns] / width
+        if len(line) < 2:
+            return bool(len(line)) and float(np.max(np.abs(line[0] - here))) < 1e-2
+        a, b = line[:-1], line[1:]
+        span = b - a
+        share = np.clip(np.sum((here - a) * span, axis=1) / np.maximum(np.sum(span * span, axis=1), 1e-300), 0, 1)
+        return float(np.min(np.linalg.norm(a + share[:, None] * span - here, axis=1))) < 1e-2
+
+    if zoom[0] <= 0.0 <= zoom[1]:
+        # Without the law (its parameter at 0) the coupled pair has its own folds (Adler's
+        # c = Δν): their curves show where the law's locking region meets them.
+        bare = ContinuationProblem(system=system, parameter=coupling, bounds=coupling_bounds,
+                                   fixed=law_parameter.overrides(0.0))
+        coupling_results = [*coupling_results, (0.0, continue_equilibria(bare, engine=Crystalbox(settings)))]
+    for value, result in coupling_results:
+        if result is None or not zoom[0] <= value <= zoom[1]:
             continue
-        here = np.array([point.value, law_parameter.value]) / width
-
-        def passes(curve: Curve) -> bool:
-            columns = [curve.parameters.index(coupling.name), curve.parameters.index(law_parameter.name)]
-            return bool(len(curve)) and float(np.min(np.max(np.abs(curve.values[:, columns] / width - here),
-                                                            axis=1))) < 1e-3
-
-        traced = any(curve.kind is point.kind and passes(curve) for curve in curves)
-        if not traced:
-            seeds.append(point)
-    if seeds:
-        other = ContinuationProblem(system=system, parameter=coupling, bounds=coupling_bounds)
-        curves += curves_of(other, seeds, law_parameter, zoom, settings)
+        # The law parameter at this family's value, so that the curve starts where the point was found.
+        shifted = replace(law_parameter, value=value,
+                          base=tuple((name, law_parameter.overrides(value)[name]) for name, _ in law_parameter.base))
+        other = ContinuationProblem(system=system, parameter=coupling, bounds=coupling_bounds, fixed=result.fixed)
+        for point in result.special_points:
+            if point.kind not in (PointKind.FOLD, PointKind.HOPF) or not point.located:
+                continue
+            here = np.array([point.value, value]) / width
+            if not any(curve.kind is point.kind and passes(curve, here) for curve in curves):
+                curves += curves_of(other, [point], shifted, zoom, settings)
     return tuple(curves)
 
 
