@@ -14,7 +14,13 @@ computes, and what the study of a front does for the law parameter and the coupl
    (:mod:`analysis.thresholds`) where the two sides differ in what a simulation shows
    (locked, drifting, quenched); an edge between a phase-locked state and a libration
    (both frequency-locked) is a Neimark–Sacker point of the full system's periodic orbit,
-   located by :mod:`analysis.orbits` when a full-system orbit function is given.
+   located by continuing that orbit (:mod:`analysis.orbits`).
+
+A parameter first-order averaging does not see (:func:`averaging_sees`: the gain of cos ẋ1,
+whose first harmonic vanishes on every orbit) gets its regimes from the full system's
+locked orbit instead — the harmonic balance (:mod:`analysis.harmonic_balance`) as the
+explainable step, the orbit continued by shooting for its stability — and, where no
+orbit decides, from a scan of direct simulations (:func:`scanned_thresholds`).
 
 A part that fails is a note of the result, not an exception: the others still report.
 """
@@ -37,8 +43,9 @@ from .averaging import probe_states
 from .branches import ContinuationResult, PointKind, SpecialPoint, wrapped
 from .cycles import CycleBranch, CycleSettings, continue_cycle
 from .engine import Engine, continue_equilibria
-from .harmonic_balance import HarmonicBalanceResult, HarmonicBranch, continue_harmonic_balance, harmonic_convergence
+from .equilibria import Stability
 from .floquet import floquet
+from .harmonic_balance import HarmonicBalanceResult, HarmonicBranch, continue_harmonic_balance, harmonic_convergence
 from .orbits import OrbitBranch, OrbitSettings, continue_orbit
 from .parameters import (
     GAIN,
@@ -257,10 +264,10 @@ def cycle_segments(cycle: CycleBranch) -> list[StableSegment]:
     def add(a: float, b: float, kind: Regime) -> None:
         segments.append(StableSegment(low=min(a, b), high=max(a, b), regime=kind))
 
-    if points and points[0].stability.value == "stable":
+    if points and points[0].stability is Stability.STABLE:
         add(cycle.hopf_value, points[0].value, regime(points[0]))
     for a, b in zip(points, points[1:]):
-        if not (a.stability.value == "stable" and b.stability.value == "stable"):
+        if not (a.stability is Stability.STABLE and b.stability is Stability.STABLE):
             continue
         if regime(a) is regime(b):
             add(a.value, b.value, regime(a))
@@ -315,9 +322,8 @@ class HarmonicStudy:
                 "branch": None if self.branch is None else self.branch.to_json()}
 
 
-
 def harmonic_study(problem: Problem, law: ControlLaw, parameter: str, bounds: tuple[float, float], harmonics: int,
-                    continue_it: bool) -> HarmonicStudy:
+                   continue_it: bool) -> HarmonicStudy:
     """Harmonic balance at 1, 3, …, ``harmonics``; continued in ``parameter`` (downwards from the nominal) if asked.
 
     The continuation starts at the nominal value (where the locked orbit was found), so
