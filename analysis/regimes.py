@@ -70,8 +70,8 @@ class StableSegment:
     regime: Regime
     quench_level: bool = False  # one end is where an amplitude crosses the quench level
 
-    def covers(self, value: float) -> bool:
-        return self.low <= value <= self.high
+    def covers(self, value: float, tolerance: float = 0.0) -> bool:
+        return self.low - tolerance <= value <= self.high + tolerance
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -219,8 +219,11 @@ def regime_map(
     grid = np.linspace(low, high, samples)
     step = (high - low) / (samples - 1)
 
+    # An engine's branch may start a rounding error inside the bounds (AUTO-07p at 5e-12).
+    slack = 1e-9 * (high - low)
+
     def attractors_at(value: float) -> tuple[Regime, ...]:
-        found = {s.regime for s in segments if s.covers(value)}
+        found = {s.regime for s in segments if s.covers(value, slack)}
         return tuple(r for r in PRECEDENCE if r in found) or (Regime.DRIFTING,)
 
     sampled = [attractors_at(float(v)) for v in grid]
