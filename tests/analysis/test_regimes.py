@@ -133,3 +133,10 @@ def test_a_law_averaging_cannot_see_gets_its_critical_gain_from_the_full_systems
     assert entry.full_system == pytest.approx(entry.predicted, rel=2e-3)
     data = json.loads(json.dumps(study.to_json(), allow_nan=False))
     assert data["harmonic_balance"]["branch"]["folds"] and data["regions"][-1]["regime"] == "phase_locked"
+
+
+def test_a_branch_starting_a_rounding_error_inside_the_bounds_covers_the_bound():
+    """AUTO-07p starts its branches at k = 5e-12, not 0: no region of width 5e-12 may appear."""
+    segments = [StableSegment(low=5e-12, high=1.0, regime=Regime.PHASE_LOCKED)]
+    result = regime_map("k", (0.0, 1.0), segments, [], samples=101)
+    assert [(r.low, r.high, r.regime) for r in result.regions] == [(0.0, 1.0, Regime.PHASE_LOCKED)]
