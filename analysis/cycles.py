@@ -477,72 +477,51 @@ class Attractor:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Flow:
-    """F, F_x and F_p of a problem at one parameter value, as one tape (cheap per call)."""
+    """F, F_x and F_p of a problem at one parameter value: tapes over the state alone.
 
-    programs: tuple[Program, Program]  # (F, F_x row-major, F_p) and F alone
-    env: dict
+    The parameters (and on the numerical path the quadrature nodes of the fast phase)
+    are bound once per parameter value (:meth:`Program.bind`), so that each of the some
+    10³ right-hand-side calls of a shot evaluates only what depends on the state, on
+    Python floats (:meth:`Program.run_floats`); on the numerical path the mean over the
+    nodes is taken through the parts polynomial in the state, and only the rest (the
+    law's non-polynomial terms) is evaluated on the nodes.
+    """
+
+    programs: tuple[Program, Program]  # unbound: (F, F_x row-major, F_p) and F alone
+    env: dict  # the bound values: parameters, and the nodes of τ on the numerical path
+    average: bool  # the numerical path: outputs are means over the nodes
     states: tuple[sympy.Symbol, ...]
-    nodes: int
+    linear_program: Program  # programs[0] bound
+    field_programs: list  # programs[1] bound on first use (most shots need F only at their end)
 
     @classmethod
     def at(cls, problem: ContinuationProblem, value: float, programs: tuple[Program, Program]) -> _Flow:
         system = problem.system
         env = {symbol(n): float(v) for n, v in (system.parameters | problem.values(value)).items()}
-        nodes = system.quadrature_nodes if system.method is AveragingMethod.NUMERICAL else 0
-        if nodes:
+        numerical = system.method is AveragingMethod.NUMERICAL
+        if numerical:
+            nodes = system.quadrature_nodes
             env[_TAU] = 2.0 * np.pi * np.arange(nodes) / nodes
-        return cls(programs, env, tuple(symbol(n) for n in system.state_names), nodes)
+        return cls(programs, env, numerical, tuple(symbol(n) for n in system.state_names),
+                   programs[0].bind(env, average=numerical), [])
 
-    def _run(self, program: Program, x: np.ndarray) -> np.ndarray:
-        env = dict(self.env)
-        env.update(zip(self.states, x.tolist()))
-        if not self.nodes and _polynomial_tape(program):
-            try:
-                return np.array(_run_floats(program, env))
-            except (ZeroDivisionError, OverflowError):
-                pass  # the tape's numpy semantics below give inf/NaN rows instead
+    @staticmethod
+    def _run(program: Program, values: dict) -> np.ndarray:
+        try:
+            return np.array(program.run_floats(values))
+        except ArithmeticError:
+            pass  # the tape's numpy semantics below give inf/NaN rows instead
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            raw = program.run(env)
-            if self.nodes:
-                return np.array([float(np.broadcast_to(r, (self.nodes,)).mean()) for r in raw])
-            return np.array([float(r) for r in raw])
+            return np.array([float(r) for r in program.run(values)])
 
     def linearised(self, x: np.ndarray) -> np.ndarray:
         """``(F, F_x row-major, F_p)`` at ``x``, concatenated."""
-        return self._run(self.programs[0], x)
+        return self._run(self.linear_program, dict(zip(self.states, x.tolist())))
 
     def field(self, x: np.ndarray) -> np.ndarray:
-        return self._run(self.programs[1], x)
-
-
-def _polynomial_tape(program: Program) -> bool:
-    """Only sums, products and integer powers: evaluable on Python floats."""
-    return all(op in ("add", "mul") or (op == "pow" and isinstance(e, int)) for op, _, e in program.instructions)
-
-
-def _run_floats(program: Program, env: dict) -> list[float]:
-    """:meth:`Program.run` of a polynomial tape on Python floats.
-
-    The integrations call the averaged field some 10⁵ times per branch with scalar
-    states; numpy's per-operation overhead on 0-d values then dominates, and plain floats
-    are about five times faster. Raises ZeroDivisionError (a zero amplitude under a
-    negative power) or OverflowError, on which the caller falls back to the tape.
-    """
-    slots = [float(env[s]) for s in program.inputs]
-    slots.extend(program.constants)
-    for operation, args, exponent in program.instructions:
-        if operation == "add":
-            result = slots[args[0]]
-            for a in args[1:]:
-                result += slots[a]
-        elif operation == "mul":
-            result = slots[args[0]]
-            for a in args[1:]:
-                result *= slots[a]
-        else:
-            result = slots[args[0]] ** exponent
-        slots.append(result)
-    return [slots[i] for i in program.outputs]
+        if not self.field_programs:
+            self.field_programs.append(self.programs[1].bind(self.env, average=self.average))
+        return self._run(self.field_programs[0], dict(zip(self.states, x.tolist())))
 
 
 def _flow_programs(problem: ContinuationProblem) -> tuple[Program, Program]:
@@ -588,7 +567,7 @@ def _shoot(flow: _Flow, x0: np.ndarray, period: float, settings: CycleSettings) 
     if not (solution.success and np.all(np.isfinite(y))):
         return _Shot(nan, np.full((d, d), np.nan), nan, nan, False)
     end = y[:d]
-    return _Shot(end, y[d:d + d * d].reshape(d, d), y[d + d * d:], flow.field(end), True)
+    return _Shot(end, y[d:d + d * d].reshape(d, d), y[d + d * d:], flow.linearised(end)[:d], True)
 
 
 def _orbit(flow: _Flow, x0: np.ndarray, period: float, settings: CycleSettings):
