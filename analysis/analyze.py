@@ -20,7 +20,7 @@ from crystalbox import ControlLaw, Problem, to_infix
 from crystalbox.records import json_number
 
 from .averaging import AveragedSystem, AveragingMethod, average, reduced_trajectory_start
-from .describing import orbit_validity
+from .describing import effective_gain_sentence, orbit_validity
 from .equilibria import EquilibriumSearch, EquilibriumSettings, find_equilibria, is_synchronised
 from .overrides import apply_overrides
 from .symbolic import PreparedLaw, prepare_law
@@ -46,6 +46,9 @@ class Analysis:
         A stable phase-locked state with all amplitudes non-zero exists.
     warnings
         Limits of validity met on the way (large gains, quadrature, collapses).
+    explanations
+        What the law does to each oscillator's first harmonic on the predicted orbit (the
+        Bessel closed form for sin or cos of a sensor, else the describing function).
     """
 
     problem: Problem
@@ -54,13 +57,15 @@ class Analysis:
     search: EquilibriumSearch
     synchronised: bool
     warnings: tuple[str, ...]
+    explanations: tuple[str, ...] = ()
 
     @property
     def law(self) -> ControlLaw:
         return self.prepared.law
 
     def to_json(self) -> dict:
-        """Plain JSON data: ``law, simplified, equations, state_names, equilibria, synchronised, warnings, notes``.
+        """Plain JSON data: ``law, simplified, equations, state_names, equilibria, synchronised, warnings, notes,
+        explanations``.
 
         ``equations`` is LaTeX (empty for a numerically averaged law); each equilibrium is
         ``{"state": {name: value}, "eigenvalues": [[re, im], …], "stable": bool}`` and the
@@ -84,6 +89,7 @@ class Analysis:
             "synchronised": self.synchronised,
             "warnings": list(self.warnings),
             "notes": list(self.search.notes),
+            "explanations": list(self.explanations),
         }
 
     def format_text(self) -> str:
@@ -117,6 +123,8 @@ class Analysis:
             extra = "" if math.isnan(e.frequency) else f", frequency {e.frequency:.6g}"
             label = "trivial (all amplitudes zero)" if e.trivial else state
             lines.append(f"  {e.stability.value:<9} {label}; largest Re(eigenvalue) {growth:+.4g}{extra}")
+        for explanation in self.explanations:
+            lines.append(f"on the orbit {explanation}")
         for note in self.search.notes + self.warnings:
             lines.append(f"note: {note}")
         verdict = "synchronised (a stable phase-locked state exists)" if self.synchronised else "not synchronised"
@@ -180,6 +188,7 @@ def analyze(
     locked = [e for e in search.equilibria if e.stable and not e.trivial]
     orbit = np.asarray(locked[0].state, dtype=float) if locked else starts[1]
     warnings = list(orbit_validity(problem, prepared.law, orbit))
+    explanations = effective_gain_sentence(problem, prepared.law, orbit)
     return Analysis(
         problem=problem,
         prepared=prepared,
@@ -187,4 +196,5 @@ def analyze(
         search=search,
         synchronised=synchronised,
         warnings=tuple(warnings),
+        explanations=explanations,
     )

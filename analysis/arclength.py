@@ -34,6 +34,30 @@ from .parameters import ContinuationParameter, system_parameter
 _TAU = sympy.Symbol("tau", real=True)  # the fast phase of numerically averaged systems
 
 
+def check_arclength_steps(settings) -> None:
+    """The step control every pseudo-arclength settings object shares, checked.
+
+    ``settings`` has ``step``, ``min_step``, ``max_step``, ``max_steps``, ``growth`` and
+    ``max_turn`` (:class:`ContinuationSettings`, :class:`analysis.cycles.CycleSettings`).
+
+    Raises
+    ------
+    ValueError
+        Naming the setting and what it must be.
+    """
+    if not 0 < settings.min_step <= settings.step <= settings.max_step:
+        raise ValueError(
+            f"need 0 < min_step <= step <= max_step, got {settings.min_step}, {settings.step}, {settings.max_step}: "
+            "choose step between min_step and max_step"
+        )
+    if settings.max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {settings.max_steps}")
+    if not settings.growth >= 1:
+        raise ValueError(f"growth must be >= 1 (1 keeps the step fixed), got {settings.growth}")
+    if not 0 < settings.max_turn < math.pi / 2:
+        raise ValueError(f"max_turn must be in (0, pi/2) radians, got {settings.max_turn}")
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class ContinuationSettings:
     """Settings of the continuation; immutable and validated.
@@ -83,17 +107,7 @@ class ContinuationSettings:
     start_values: int = 9
 
     def __post_init__(self) -> None:
-        if not 0 < self.min_step <= self.step <= self.max_step:
-            raise ValueError(
-                f"need 0 < min_step <= step <= max_step, got {self.min_step}, {self.step}, {self.max_step}: "
-                "choose step between min_step and max_step"
-            )
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if not self.growth >= 1:
-            raise ValueError(f"growth must be >= 1 (1 keeps the step fixed), got {self.growth}")
-        if not 0 < self.max_turn < math.pi / 2:
-            raise ValueError(f"max_turn must be in (0, pi/2) radians, got {self.max_turn}")
+        check_arclength_steps(self)
         if not 0 < self.tolerance < 1e-4:
             raise ValueError(f"tolerance must be in (0, 1e-4), got {self.tolerance}")
         if self.max_iterations < 2:

@@ -59,7 +59,7 @@ from crystalbox import ControlLaw, Problem
 from crystalbox.expression import symbol
 from crystalbox.records import json_number
 
-from .arclength import ContinuationProblem, PseudoArclength
+from .arclength import ContinuationProblem, PseudoArclength, check_arclength_steps
 from .averaging import AveragingMethod
 from .branches import PointKind, SpecialPoint
 from .equilibria import Stability
@@ -168,7 +168,7 @@ class CycleSettings:
     epsilon: float = 0.02
     step: float = 0.02
     min_step: float = 1e-6
-    max_step: float = 0.15
+    max_step: float = 0.05  # 0.15 let sin(xdot1) on the sync preset jump to another branch
     max_steps: int = 200
     growth: float = 1.5
     max_turn: float = 0.5
@@ -187,17 +187,7 @@ class CycleSettings:
     def __post_init__(self) -> None:
         if not 0 < self.epsilon < 1:
             raise ValueError(f"epsilon must be in (0, 1) (state units), got {self.epsilon}")
-        if not 0 < self.min_step <= self.step <= self.max_step:
-            raise ValueError(
-                f"need 0 < min_step <= step <= max_step, got {self.min_step}, {self.step}, {self.max_step}: "
-                "choose step between min_step and max_step"
-            )
-        if self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
-        if not self.growth >= 1:
-            raise ValueError(f"growth must be >= 1 (1 keeps the step fixed), got {self.growth}")
-        if not 0 < self.max_turn < math.pi / 2:
-            raise ValueError(f"max_turn must be in (0, pi/2) radians, got {self.max_turn}")
+        check_arclength_steps(self)
         if not 0 < self.tolerance < 1e-3:
             raise ValueError(f"tolerance must be in (0, 1e-3), got {self.tolerance}")
         if self.max_iterations < 2:
@@ -585,6 +575,7 @@ def _winding(z: np.ndarray, closest: complex) -> int:
     reliable even when the angle of ``z`` turns quickly there.
     """
     direction = -closest / abs(closest) if abs(closest) > 0 else 1.0
+    z = np.append(z[:-1], z[0])  # closed exactly: a crossing between the last sample and the first counts once
     w = z / direction  # the ray is the positive real axis of w
     im, re = w.imag, w.real
     count = 0
@@ -895,6 +886,9 @@ def _detect(shooting: _Shooting, a: _Accepted, b: _Accepted, name: str,
         kind, index = key
         located = _locate(shooting, a, b, key, settings) if settings.locate else None
         where = located or (a if abs(before) < abs(after) else b)
+        if kind is CycleKind.TORUS and not any(abs(m.imag) > 1e-8 and abs(abs(m) - 1.0) < 1e-3
+                                               for m in where.point.multipliers):
+            continue  # the product test also vanishes for a real pair with μ1·μ2 = 1: no torus there
         found.append(_special(kind, index, where, located is not None, (a.point.value, b.point.value), b, name,
                               shooting.frame))
     return sorted(found, key=lambda s: abs(s.value - a.point.value))
@@ -905,7 +899,6 @@ def _locate(shooting: _Shooting, a: _Accepted, b: _Accepted, key, settings: Cycl
     s_low, s_high = 0.0, float(a.tangent @ (b.z - a.z))
     g_low, g_high = a.tests[key], b.tests[key]
     side = 0
-    best = None
     p_scale = max(abs(a.point.value), 1e-3 * shooting.problem.scale)
     previous_value = math.inf
     for _ in range(settings.max_location_iterations):
@@ -918,8 +911,7 @@ def _locate(shooting: _Shooting, a: _Accepted, b: _Accepted, key, settings: Cycl
         correction = shooting.correct(guess, a.tangent, a.tangent @ a.z + s)
         here = shooting.accept(correction.z, a.tangent) if correction.converged else None
         if here is None:
-            return best
-        best = here
+            return None  # not located: the caller reports the bracket only
         g = here.tests[key]
         if abs(here.point.value - previous_value) <= settings.location_tolerance * p_scale or g == 0:
             return here
@@ -1083,15 +1075,15 @@ def cycle_attractor(
     correction = shooting.correct(z, row, z[-1])
     polished = shooting.accept(correction.z, None) if correction.converged else None
     if polished is None:
-        sol = _orbit(flow, guess_x, guess_t, cycle)
-        period, multipliers = guess_t, ()
-        low, high, winding, _, mean = _orbit_measures(frame, sol, period)
-        state = guess_x
+        period, multipliers, state = guess_t, (), guess_x
     else:
-        point = polished.point
-        sol = _orbit(flow, point.state, point.period, cycle)
-        low, high, winding, _, mean = _orbit_measures(frame, sol, point.period)
-        period, multipliers, state = point.period, point.multipliers, point.state
+        period, multipliers, state = polished.point.period, polished.point.multipliers, polished.point.state
+    sol = _orbit(flow, state, period, cycle)
+    if sol is None:
+        return result(AttractorKind.UNSETTLED, guess_x, frame.amplitudes(guess_x), frame.amplitudes(guess_x),
+                      frame.amplitudes(guess_x),
+                      message=f"the return map closes (T ≈ {guess_t:.6g}) but the orbit could not be integrated")
+    low, high, winding, _, mean = _orbit_measures(frame, sol, period)
     shift = max(abs(w) for w in winding) * 2 * math.pi / period if winding else 0.0
     if any(winding):
         kind = AttractorKind.ROTATION

@@ -262,7 +262,7 @@ class ClosedLoop:
     """The controlled network's vector field and its Jacobian, ready for integration.
 
     Build it with :func:`closed_loop`. Methods take the state ``(x, ẋ)`` of length 2N
-    and raise the private ``Blowup`` where the law or the state leaves the floats.
+    and raise :class:`Blowup` where the law or the state leaves the floats.
 
     Parameters
     ----------

@@ -109,6 +109,8 @@ SCHEMA: Mapping[str, Any] = {
                   "description": "analysis.orbits.OrbitBranch.to_json(): the full system's periodic orbit continued "
                                  "in the law parameter where first-order averaging does not see it"},
         "warnings": {"type": "array", "items": {"type": "string"}},
+        "explanations": {"type": "array", "items": {"type": "string"},
+                         "description": "what the law does to each oscillator's first harmonic on the predicted orbit"},
         "notes": {"type": "array", "items": {"type": "string"}},
         "floquet": {"type": ["object", "null"], "required": ["verdict"],
                     "properties": {"verdict": {"type": "string"},

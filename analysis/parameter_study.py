@@ -141,11 +141,12 @@ class ParameterStudy:
     regimes: RegimeMap | None
     thresholds: tuple[ThresholdEntry, ...]
     harmonic: HarmonicStudy | None = None
+    orbit: OrbitBranch | None = None
     warnings: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
 
     def to_json(self) -> dict:
-        """The continuation's keys plus ``cycles, regions, thresholds, harmonic_balance, warnings, notes``.
+        """The continuation's keys plus ``cycles, regions, thresholds, harmonic_balance, orbit, warnings, notes``.
 
         ``special_points`` holds the equilibria's points and the cycles' (``cycle_end``,
         ``cycle_fold``, ``torus``, ``period_doubling``, each with ``cycle``: its index
@@ -170,11 +171,16 @@ class ParameterStudy:
                     "period": json_number(point.period),
                     "multipliers": [[json_number(m.real), json_number(m.imag)] for m in point.multipliers],
                 })
+        if self.orbit is not None:
+            for point in self.orbit.special_points:
+                points.append(dict(point.to_json(), param=json_number(point.value), located=bool(point.located),
+                                   engine="crystalbox", system="full"))
         data["special_points"] = sorted(points, key=lambda p: _sort_key(p["param"]))
         data["cycles"] = [cycle.to_json() for cycle in self.cycles]
         data["regions"] = [] if self.regimes is None else self.regimes.to_json()
         data["thresholds"] = [entry.to_json() for entry in self.thresholds]
         data["harmonic_balance"] = None if self.harmonic is None else self.harmonic.to_json()
+        data["orbit"] = None if self.orbit is None else self.orbit.to_json()
         data["warnings"] = list(self.warnings)
         data["notes"] = list(self.notes)
         return data
@@ -189,18 +195,20 @@ def averaging_sees(problem: Problem, polar: ContinuationProblem, *, tolerance: f
 
     A law whose first harmonic vanishes on every orbit (cos ẋ1: cos of a sinusoid has
     even harmonics only) keeps its gain as a symbol of the quadrature integrands, but the
-    averages do not change with it: ``|∂F/∂p|`` at the probe states is rounding noise.
-    Where no probe state gives finite numbers the answer is True (not proven blind).
+    averages do not change with it: ``|∂F/∂p|`` at the probe states is rounding noise, at
+    the nominal value, both bounds and the middle (a law like −k²ẋ0 has ∂F/∂k = 0 at k = 0
+    only). Where no probe state gives finite numbers the answer is True (not proven blind).
     """
-    value = polar.parameter.value
+    low, high = polar.bounds
     judged = False
-    for state in probe_states(polar.system, problem):
-        derivative, field = polar.derivative(state, value), polar.field(state, value)
-        if not (np.all(np.isfinite(derivative)) and np.all(np.isfinite(field))):
-            continue
-        judged = True
-        if np.max(np.abs(derivative)) > tolerance * max(1.0, float(np.max(np.abs(field)))):
-            return True
+    for value in (polar.parameter.value, low, 0.5 * (low + high), high):
+        for state in probe_states(polar.system, problem):
+            derivative, field = polar.derivative(state, value), polar.field(state, value)
+            if not (np.all(np.isfinite(derivative)) and np.all(np.isfinite(field))):
+                continue
+            judged = True
+            if np.max(np.abs(derivative)) > tolerance * max(1.0, float(np.max(np.abs(field)))):
+                return True
     # Blindness is claimed only on finite evidence.
     return not judged
 
@@ -452,9 +460,10 @@ def orbit_torus(problem: Problem, law: ControlLaw, regimes: RegimeMap,
             return math.nan, (f"no Neimark–Sacker point of the full system's periodic orbit between {name} = "
                               f"{bounds[0]:.4g} and {bounds[1]:.4g} ({branch.message})")
         nearest = min(tori, key=lambda p: abs(p.value - predicted))
-        return nearest.value, (f"Neimark–Sacker (torus) point of the full system's periodic orbit: shooting with "
-                               f"Floquet multipliers, continued from {name} = {start:.4g} (the libration of the "
-                               "averaged system is the torus born there)")
+        return nearest.value, (f"Neimark–Sacker (torus) point of the full system's periodic orbit"
+                               f"{'' if nearest.located else ' (bracketed only)'}: shooting with Floquet "
+                               f"multipliers, continued from {name} = {start:.4g} (the libration of the averaged "
+                               "system is the torus born there)")
 
     return locate
 
@@ -584,27 +593,39 @@ def study_parameter(
     if regimes is not None:
         torus = None if orbit_settings is None else orbit_torus(problem, law, regimes, orbit_settings)
         thresholds = thresholds_of(problem, law, regimes, evaluator, threshold_settings, torus=torus)
-    notes.append(_DECIDES)
+    notes.append(_DECIDES if evaluator is not None else _UNDECIDED)
     return ParameterStudy(parameter=name, bounds=(low, high), continuation=result, cycles=cycles, regimes=regimes,
                           thresholds=thresholds, warnings=tuple(warnings), notes=tuple(notes))
 
 
+_UNDECIDED = ("averaging predicts, the full system decides: no direct simulations were run here, so every "
+              "threshold's full_system value is unknown (NaN)")
 _DECIDES = ("averaging predicts, the full system decides: each threshold's full_system value is where direct "
             "simulations of the full system change regime (or, between a phase-locked state and a libration, "
             "where its periodic orbit loses stability)")
 
 
+@dataclass(frozen=True, slots=True, kw_only=True, eq=False)
+class BlindStudy:
+    """What decides a parameter first-order averaging does not see (:func:`blind_regimes`)."""
+
+    harmonic: HarmonicStudy | None
+    orbit: OrbitBranch | None
+    regimes: RegimeMap | None
+    notes: tuple[str, ...] = ()
+
+
 def blind_regimes(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float], harmonics: int,
-                  orbit_settings: OrbitSettings | None, *, harmonic: HarmonicStudy | None = None
-                  ) -> tuple[HarmonicStudy | None, OrbitBranch | None, RegimeMap | None, tuple[str, ...]]:
+                  orbit_settings: OrbitSettings | None, *, harmonic: HarmonicStudy | None = None) -> BlindStudy:
     """The regimes of a parameter first-order averaging does not see, from the full system's locked orbit.
 
     The harmonic balance (its convergence in H, its continuation to the fold where the
     orbit ceases to exist) is the cheap, explainable step; the periodic orbit continued by
     shooting decides stability, so its regimes are used where it could be computed. The
     orbit is continued from the nominal value over the part of ``bounds`` below it (and
-    above it when the nominal lies below the bounds). Returns the harmonic study, the
-    orbit branch, the regimes and notes; ``harmonic``, if given, is a harmonic study already made.
+    above it when the nominal lies below the bounds); ``harmonic``, if given, is a harmonic
+    study already made. The harmonic balance's regimes (existence only) are used where the
+    orbit could not be computed at all; an orbit that is unstable everywhere decides none.
     """
     notes = []
     if harmonic is None and harmonics:
@@ -641,18 +662,19 @@ def blind_regimes(problem: Problem, law: ControlLaw, name: str, bounds: tuple[fl
             covered = (max(bounds[0], reach[0]), min(bounds[1], reach[1]))
             if covered[0] < covered[1]:
                 regimes = orbit_regimes(name, covered, orbit)
-    if regimes is None and harmonic is not None and harmonic.branch is not None:
+    if (orbit is None or not orbit.points) and harmonic is not None and harmonic.branch is not None:
         regimes = harmonic_regimes(name, bounds, harmonic.branch)
-    return harmonic, orbit, regimes, tuple(notes)
+    return BlindStudy(harmonic=harmonic, orbit=orbit, regimes=regimes, notes=tuple(notes))
 
 
 def _blind_study(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float], why: str, *,
                  evaluator: Evaluator | None, threshold_settings: ThresholdSettings, harmonics: int,
                  orbit_settings: OrbitSettings | None, warnings: Sequence[str]) -> ParameterStudy:
     """The parameter the averaged equations do not see: the full system's locked orbit instead."""
-    harmonic, _, regimes, found = blind_regimes(problem, law, name, bounds, harmonics, orbit_settings)
+    blind = blind_regimes(problem, law, name, bounds, harmonics, orbit_settings)
+    harmonic, regimes = blind.harmonic, blind.regimes
     notes = [f"first-order averaging does not depend on {name} ({why}): the regimes come from the full "
-             "system's locked orbit (harmonic balance, and its Floquet multipliers by shooting)", *found]
+             "system's locked orbit (harmonic balance, and its Floquet multipliers by shooting)", *blind.notes]
     if regimes is not None:
         thresholds = thresholds_of(problem, law, regimes, evaluator, threshold_settings)
     elif evaluator is not None:
@@ -660,6 +682,7 @@ def _blind_study(problem: Problem, law: ControlLaw, name: str, bounds: tuple[flo
                                         why="neither averaging nor the full system's periodic orbit decides it")
     else:
         thresholds = ()
-    notes.append(_DECIDES)
+    notes.append(_DECIDES if evaluator is not None else _UNDECIDED)
     return ParameterStudy(parameter=name, bounds=bounds, continuation=None, cycles=(), regimes=regimes,
-                          thresholds=thresholds, harmonic=harmonic, warnings=tuple(warnings), notes=tuple(notes))
+                          thresholds=thresholds, harmonic=harmonic, orbit=blind.orbit, warnings=tuple(warnings),
+                          notes=tuple(notes))

@@ -205,7 +205,7 @@ def _parameter(system: AveragedSystem, problem: Problem, name: str) -> Continuat
 def apply_parameter(problem: Problem, law: ControlLaw, name: str, value: float) -> tuple[Problem, ControlLaw]:
     """The full (non-averaged) problem and law at a parameter value.
 
-    For direct simulations that confirm critical values: ``k`` sets the law constant,
+    For the direct simulations that locate critical values on the full system: ``k`` sets the law constant,
     ``gamma`` multiplies the law by a literal ``value``, ``c``/``c1`` set the coupling and
     ``delta_omega`` sets ω1 = ω0 + value.
 

@@ -223,6 +223,8 @@ def _law_section(study: LawStudy, figures: dict[str, Path], directory: Path) -> 
         f" coupling c = {study.nominal['c']:.6g}",
         f"- averaged prediction at the nominal parameters: "
         f"{'synchronised (a stable locked state exists)' if analysis.synchronised else 'not synchronised'}",
+        *(f"- on the predicted orbit {_cell(text)}" for text in analysis.explanations),
+        *(f"- **validity**: {_cell(text)}" for text in analysis.warnings),
         "",
         "Averaged amplitude/phase equations (first-order averaging, reference frequency ω̄ = mean ωⱼ):",
         "",
@@ -294,8 +296,7 @@ def _stage_table(study: LawStudy) -> list[str]:
     """A table of the stages that failed or were skipped: stage, status, message."""
     lines = ["| stage | status | message |", "|---|---|---|"]
     for stage in study.unsuccessful:
-        message = printable(stage.message.replace("\n", " ")).replace("|", "\\|")
-        lines.append(f"| {stage.title} | **{stage.status}** | {message} |")
+        lines.append(f"| {stage.title} | **{stage.status}** | {_cell(stage.message)} |")
     return lines
 
 
@@ -303,12 +304,21 @@ def _label(parameter: str) -> str:
     return "c" if parameter in ("c", "c2") else parameter
 
 
+def _cell(text: str) -> str:
+    """Text for a Markdown table cell: printable, on one line, its bars escaped (|ΔΩ| is in methods)."""
+    return printable(str(text).replace("\n", " ")).replace("|", "\\|")
+
+
 def _full_value(entry) -> str:
     """The full system's value of a critical value, or why there is none, for a table cell."""
+    search = entry.search
     if math.isfinite(entry.full_system):
+        if search is not None and search.status != "located":
+            low, high = search.bracket
+            return f"{entry.full_system:.6g} ({search.status}: within [{low:.6g}, {high:.6g}])"
         return f"{entry.full_system:.6g}"
-    if entry.search is not None:
-        return f"not found ({entry.search.status})"
+    if search is not None:
+        return f"not found ({search.status})"
     return "—"
 
 
@@ -328,9 +338,9 @@ def _critical_lines(study: LawStudy) -> list[str]:
         if entry.search is not None and entry.search.below is not None:
             seen = f" (full system: {entry.search.below} → {entry.search.above})"
         predicted = f"{entry.predicted:.8g}" if math.isfinite(entry.predicted) else "— (none)"
-        lines.append(f"| {_label(entry.parameter)} | {predicted} | {entry.edge.kind} | "
+        lines.append(f"| {_cell(_label(entry.parameter))} | {predicted} | {_cell(entry.edge.kind)} | "
                      f"{entry.edge.below} → {entry.edge.above} | {_full_value(entry)}{seen} | {relative} | "
-                     f"{entry.method} |")
+                     f"{_cell(entry.method)} |")
     return lines + [""]
 
 
@@ -388,13 +398,15 @@ def _orbit_lines(study: LawStudy) -> list[str]:
     for point in orbit.special_points:
         lines.append(f"  - {point.kind} at {_label(orbit.parameter)} = {point.value:.8g}"
                      f"{'' if point.located else ' (bracketed)'}: {point.meaning}")
+    lines += [f"- {_cell(note)}" for note in study.blind.notes]
     return lines + [""]
 
 
 def _summary(study: LawStudy) -> tuple[str, str, str, str, str]:
     values = "; ".join(
         f"{_label(p.parameter)}* = " + (f"{p.predicted:.4g}" if math.isfinite(p.predicted) else "(no prediction)")
-        + (f" → {p.full_system:.4g}" if math.isfinite(p.full_system) else (" ✗" if p.search is not None else ""))
+        + (f" → {p.full_system:.4g}" + ("" if p.search is None or p.search.status == "located" else " (?)")
+           if math.isfinite(p.full_system) else " ✗")
         for p in study.critical
     ) or "none"
     regime = "—"
@@ -491,8 +503,9 @@ def assemble_report(
     for section in laws:
         if section.summary is not None:
             lines.append("| " + " | ".join(section.summary) + " |")
-    lines += ["", "(predicted: the averaged system, or harmonic balance where averaging does not see the law; → the "
-              "value where direct simulations of the full system change regime; ✗ none found next to it)", ""]
+    lines += ["", "(predicted: the averaged system, or the full system's periodic orbit and harmonic balance where "
+              "averaging does not see the law; → the full system's value: where direct simulations change regime, or "
+              "where its periodic orbit loses stability; (?) a search stopped by its budget; ✗ none found)", ""]
     written: list[Path] = []
     for section in (*front, *laws):
         lines += section.lines
@@ -551,14 +564,15 @@ def analysis_record(study: LawStudy, *, run_id: str, source: str, report: Path |
     record["critical_values"] = [p.to_json() for p in study.critical]
     record["regions"] = [{"parameter": m.parameter, "regions": m.to_json()} for m in study.regimes]
     record["cycles"] = [cycle.to_json() for family in study.cycles for cycle in family.cycles]
-    harmonic = study.harmonic_balance
-    if harmonic is not None:
-        record["harmonic_balance"] = {"convergence": [r.to_json() for r in harmonic.convergence],
-                                      "branch": None if harmonic.branch is None else harmonic.branch.to_json()}
+    if study.harmonic_balance is not None:
+        record["harmonic_balance"] = study.harmonic_balance.to_json()
     if study.orbit is not None:
         record["orbit"] = study.orbit.to_json()
     record["warnings"] = [] if analysis is None else list(analysis.warnings)
-    record["notes"] = list(study.notes) + [note for family in study.cycles for note in family.notes]
+    record["notes"] = (list(study.notes) + [note for family in study.cycles for note in family.notes]
+                       + ([] if study.blind is None else list(study.blind.notes)))
+    if analysis is not None:
+        record["explanations"] = list(analysis.explanations)
     if study.floquet is not None:
         f = study.floquet
         record["floquet"] = {

@@ -66,6 +66,7 @@ from .network import OrderParameterComparison, compare_order_parameter
 from .orbits import OrbitBranch, OrbitSettings
 from .parameter_study import (
     SETTLED_SEARCH,
+    BlindStudy,
     CycleFamily,
     HarmonicStudy,
     ThresholdEntry,
@@ -180,7 +181,7 @@ class StudySettings:
             raise ValueError("coupling_span and coupling_floor must be > 0")
         if self.grid < 0 or self.grid == 1:
             raise ValueError(f"grid must be 0 (off) or >= 2 points per axis, got {self.grid}")
-        if self.harmonics < 0 or self.harmonics > 32:
+        if isinstance(self.harmonics, bool) or not isinstance(self.harmonics, int) or not 0 <= self.harmonics <= 32:
             raise ValueError(f"harmonics must be in 0..32 (0: no harmonic balance), got {self.harmonics}")
         if self.engine is None:
             object.__setattr__(self, "engine", Crystalbox(self.continuation))
@@ -316,6 +317,8 @@ class LawStudy:
 
     The values (``analysis``, ``law_continuation``, ...) are read off :attr:`stages`:
     None (or empty) where a stage failed, was skipped or was not requested.
+    ``regimes`` are the regimes over each parameter's range (from the averaged system, or
+    for a law averaging does not see from the full system's orbit or harmonic balance);
     ``critical`` holds one entry per edge of a region of every parameter: the predicted
     value and, when the threshold stage ran, the full system's own.
     """
@@ -326,6 +329,7 @@ class LawStudy:
     nominal: dict[str, float]
     stages: tuple[StageResult, ...]
     critical: tuple[ThresholdEntry, ...] = ()
+    regimes: tuple[RegimeMap, ...] = ()
     seconds: float = 0.0
 
     @property
@@ -375,20 +379,20 @@ class LawStudy:
         """The averaged cycles of each continued parameter."""
         return tuple(self._value(Stage.CYCLES) or ())
 
-    @property
-    def regimes(self) -> tuple[RegimeMap, ...]:
-        """The regimes over each continued parameter's range."""
-        return tuple(self._value(Stage.REGIMES) or ())
 
     @property
     def harmonic_balance(self) -> HarmonicStudy | None:
         return self._value(Stage.HARMONIC_BALANCE)
 
     @property
+    def blind(self) -> BlindStudy | None:
+        """What decides the law parameter where first-order averaging does not see it."""
+        return self._value(Stage.ORBITS)
+
+    @property
     def orbit(self) -> OrbitBranch | None:
         """The full system's periodic orbit continued in the law parameter (where averaging is blind to it)."""
-        value = self._value(Stage.ORBITS)
-        return None if value is None else value[1]
+        return None if self.blind is None else self.blind.orbit
 
     @property
     def floquet(self) -> FloquetResult | None:
@@ -549,9 +553,9 @@ def study_law(
         if stage_finished is not None:
             stage_finished(stages[-1])
 
-    def done(critical: Sequence[ThresholdEntry] = ()) -> LawStudy:
+    def done(critical: Sequence[ThresholdEntry] = (), regimes: Sequence[RegimeMap] = ()) -> LawStudy:
         return LawStudy(index=index, law=law, law_parameter=parameter, nominal=nominal, stages=tuple(stages),
-                        critical=tuple(critical), seconds=time.perf_counter() - started)
+                        critical=tuple(critical), regimes=tuple(regimes), seconds=time.perf_counter() - started)
 
     if problem.network.size > settings.symbolic_size_limit:
         _study_network(problem, law, trajectory, stage, skipped)
@@ -629,7 +633,7 @@ def study_law(
                                                cycles_by_parameter.get(result.parameter, ()))
                                     for p, bounds, result in continued)).value or ()
 
-    blind = law_result is None and law_parameter is None and problem.network.size >= 2
+    blind = law_parameter is None and problem.network.size >= 2
     if settings.harmonics and problem.network.size >= 2:
         # The cheap step between averaging and the full orbit; where first-order averaging
         # cannot see the law parameter (cos ẋ1) it is continued to its fold.
@@ -642,12 +646,13 @@ def study_law(
         balanced = next((s.value for s in stages if s.stage is Stage.HARMONIC_BALANCE and s.ok), None)
         harmonic_branch = None if balanced is None else balanced.branch
         if settings.orbits is not None:
-            orbit = stage(Stage.ORBITS, f"the full system's periodic orbit continued in {parameter}",
-                          lambda: blind_regimes(problem, law, parameter, law_bounds, 0, settings.orbits,
-                                                harmonic=balanced)).value
-            if orbit is not None and orbit[2] is not None:
-                maps.append(orbit[2])
-        if not any(m.parameter == parameter for m in maps) and harmonic_branch is not None:
+            decided = stage(Stage.ORBITS, f"the full system's periodic orbit continued in {parameter}",
+                            lambda: blind_regimes(problem, law, parameter, law_bounds, 0, settings.orbits,
+                                                  harmonic=balanced)).value
+            if decided is not None and decided.regimes is not None:
+                maps.append(decided.regimes)
+        elif harmonic_branch is not None:
+            # Without the orbit, the harmonic balance's regimes (the locked orbit's existence).
             harmonic_map = harmonic_regimes(parameter, law_bounds, harmonic_branch)
             if harmonic_map is not None:
                 maps.append(harmonic_map)
@@ -709,7 +714,7 @@ def study_law(
     if trajectory is not None:
         stage(Stage.KURAMOTO, "Kuramoto order parameter, controlled and uncontrolled",
               lambda: _kuramoto(problem, law, trajectory))
-    return done(critical)
+    return done(critical, maps)
 
 
 def _sees(problem: Problem, polar: ContinuationProblem) -> bool:

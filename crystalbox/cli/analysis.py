@@ -323,12 +323,14 @@ def analyze_command(args: argparse.Namespace) -> int:
         with _evaluator(args.connect, args.namespace) as evaluator:
             study = study_parameter(problem, law, args.continue_in, args.range, engine=ENGINES[args.engine](),
                                     evaluator=evaluator, warnings=warnings)
-        print(json.dumps(study.to_json(), indent=1) if args.json else _format_parameter_study(study))
+        print(json.dumps(study.to_json(), indent=1, allow_nan=False) if args.json else _format_parameter_study(study))
         return 0
     if args.report:
         from analysis.report import analysis_record, write_report
         from analysis.study import study_law
         from workers.fast import warm_up
+
+        from ..records import json_data
 
         problem = apply_overrides(problem, dict(args.overrides))
         warm_up()
@@ -337,11 +339,12 @@ def analyze_command(args: argparse.Namespace) -> int:
             study = study_law(problem, law, settings.study, evaluator=evaluator, trajectory=_trajectory,
                               progress=say)
         report = write_report(args.report, problem, [study], title=f"Analysis of {args.law} on {problem.name}")
-        print(json.dumps(analysis_record(study, run_id="", source="cli", report=report.path), indent=1)
+        print(json.dumps(json_data(analysis_record(study, run_id="", source="cli", report=report.path)), indent=1,
+                         allow_nan=False)
               if args.json else f"report written to {report.path}")
         return 0
     result = analyze(problem, law, dict(args.overrides))
-    print(json.dumps(result.to_json(), indent=1) if args.json else result.format_text())
+    print(json.dumps(result.to_json(), indent=1, allow_nan=False) if args.json else result.format_text())
     return 0
 
 

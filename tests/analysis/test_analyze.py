@@ -18,7 +18,7 @@ def test_json_contract_on_the_desync_preset(desync_problem):
     result = analyze(desync_problem, law(desync_problem, "0"))
     data = json.loads(json.dumps(result.to_json()))  # plain JSON all the way down
     assert set(data) == {"law", "simplified", "equations", "state_names", "equilibria", "synchronised", "warnings",
-                         "notes"}
+                         "notes", "explanations"}
     assert data["warnings"] == []  # u = 0 leaves first-order averaging valid
     assert data["law"] == "0.0" and data["simplified"] == "0"
     assert data["state_names"] == ["R0", "R1", "psi1"]

@@ -208,3 +208,21 @@ def test_sync_gain_cycle_turns_into_beating_between_the_full_systems_beating_and
     assert np.ptp(above) < 2 * math.pi
     _, below, _ = _integrate_phase(frame, framed, 0.98 * end.value, end.state, 1000.0, 1000.0)
     assert abs(below[-1] - below[0]) > 4 * 2 * math.pi
+
+
+@pytest.mark.slow
+def test_the_cycle_of_a_numerically_averaged_law_stays_on_its_branch(sync_problem):
+    """sin ẋ1 on the sync preset: with steps of 0.15 the corrector jumped from the libration
+    (min R0 = 0.73 at γ = 0.0887) to another family of cycles at γ = 0.0954, reporting ten
+    folds of cycles at one value. On its own branch the libration ends like sin ẋ0's (the
+    pair's symmetry): R0 reaches 0 at γ = 0.08255, and beyond it ψ rotates."""
+    control = law(sync_problem, "sin(xdot1)")
+    system, parameter = continuation_parameter(sync_problem, control, "gamma")
+    polar = ContinuationProblem(system=system, parameter=parameter, bounds=(0.0, 0.2))
+    result = continue_law(sync_problem, control, "gamma", (0.0, 0.2))
+    (hopf,) = [p for p in result.special_points if p.kind is PointKind.HOPF]
+    branch = continue_cycle(sync_problem, gain_law(control), polar, hopf, CycleSettings())
+    assert [(s.kind, s.reason) for s in branch.special_points] == [(CycleKind.CYCLE_END, "amplitude_zero")]
+    assert branch.special_points[0].value == pytest.approx(0.08255, abs=2e-5)
+    values = [p.value for p in branch.points]
+    assert all(b < a for a, b in zip(values, values[1:]))  # γ decreases along the branch: no jump back up

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 
@@ -16,16 +18,22 @@ from analysis.frame import rotating_frame
 from analysis.parameter_study import study_parameter
 from analysis.orbits import OrbitSettings
 from analysis.regimes import Regime, StableSegment, regime_map
+from crystalbox.cli import main
 from workers import LocalEvaluator
 
+from ..conftest import EXAMPLES
 from .conftest import law
 
 
 @pytest.fixture(scope="module")
-def desync_study(desync_problem):
-    """−k·ẋ0 on the desync preset over k ∈ [0, 0.2]: ``analyze --continue k --range 0:0.2`` on the kernel."""
-    return study_parameter(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), "k", (0.0, 0.2),
-                           engine=CRYSTALBOX, evaluator=LocalEvaluator())
+def desync_json():
+    """The issue's command: ``crystalbox analyze --law=-k*xdot0 --problem examples/desync.toml --continue k
+    --range 0:0.2 --json`` (in this process; direct simulations on the compiled kernel)."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        assert main(["analyze", "--law=-k*xdot0", "--problem", str(EXAMPLES / "desync.toml"), "--continue", "k",
+                     "--range", "0:0.2", "--json"]) == 0
+    return json.loads(printed.getvalue())
 
 
 def _settles_on(problem, value: float, start_polar) -> str:
@@ -47,31 +55,31 @@ def _settles_on(problem, value: float, start_polar) -> str:
 
 
 @pytest.mark.slow
-def test_the_desync_window_is_bounded_by_the_fold_and_the_cycle_end(desync_study, desync_problem):
-    regions = desync_study.regimes.regions
-    assert [str(r.regime) for r in regions] == ["phase_locked", "drifting", "libration", "phase_locked"]
-    fold, cycle_end, hopf = (edge.point for edge in desync_study.regimes.edges)
-    assert fold.kind is PointKind.FOLD and fold.value == pytest.approx(0.01632158568, abs=1e-9)
-    assert cycle_end.kind is PointKind.CYCLE_END and 0.0275 < cycle_end.value < 0.0285
-    assert hopf.kind is PointKind.HOPF and hopf.value == pytest.approx(0.0311938767, abs=1e-9)
-    assert hopf.criticality == "super"  # not the window's edge: a stable libration is born below it
+def test_the_desync_window_is_bounded_by_the_fold_and_the_cycle_end(desync_json, desync_problem):
+    regions = desync_json["regions"]
+    assert [r["regime"] for r in regions] == ["phase_locked", "drifting", "libration", "phase_locked"]
+    fold, cycle_end, hopf = desync_json["thresholds"]
+    assert fold["kind"] == "fold" and fold["predicted"] == pytest.approx(0.01632158568, abs=1e-9)
+    assert cycle_end["kind"] == "cycle_end" and 0.0275 < cycle_end["predicted"] < 0.0285
+    assert hopf["kind"] == "hopf" and hopf["predicted"] == pytest.approx(0.0311938767, abs=1e-9)
+    (point,) = [p for p in desync_json["special_points"] if p["kind"] == "hopf"]
+    assert point["criticality"] == "super"  # not the window's edge: a stable libration is born below it
     # Independent: integrate the averaged equations in the middle of every region.
     start = np.array([1.9, 1.9, 0.3])
     expected = {"phase_locked": "equilibrium", "drifting": "rotation", "libration": "libration"}
     for region in regions:
-        middle = 0.5 * (region.low + min(region.high, 0.05))
-        assert _settles_on(desync_problem, middle, start) == expected[str(region.regime)], region
+        middle = 0.5 * (region["from"] + min(region["to"], 0.05))
+        assert _settles_on(desync_problem, middle, start) == expected[region["regime"]], region
     # Just either side of the cycle end (1 %): rotation below, libration above.
-    assert _settles_on(desync_problem, 0.99 * cycle_end.value, start) == "rotation"
-    assert _settles_on(desync_problem, 1.01 * cycle_end.value, start) == "libration"
+    assert _settles_on(desync_problem, 0.99 * cycle_end["predicted"], start) == "rotation"
+    assert _settles_on(desync_problem, 1.01 * cycle_end["predicted"], start) == "libration"
 
 
 @pytest.mark.slow
-def test_continue_json_has_regions_cycle_points_and_criticality(desync_study):
-    data = json.loads(json.dumps(desync_study.to_json(), allow_nan=False))
+def test_continue_json_has_regions_cycle_points_and_criticality(desync_json):
+    data = desync_json
     assert {"parameter", "bounds", "state_names", "branches", "special_points", "regions", "thresholds", "cycles",
             "warnings", "notes"} <= set(data)
-    assert [r["regime"] for r in data["regions"]] == ["phase_locked", "drifting", "libration", "phase_locked"]
     assert data["regions"][1]["from"] == pytest.approx(0.01632158568, abs=1e-9)
     kinds = {p["kind"] for p in data["special_points"]}
     assert {"fold", "hopf", "endpoint", "cycle_end"} <= kinds
@@ -87,6 +95,21 @@ def test_continue_json_has_regions_cycle_points_and_criticality(desync_study):
     assert any("averaging predicts" in note for note in data["notes"])
 
 
+@pytest.mark.slow
+def test_the_full_system_decides_each_edge_of_the_desync_window(desync_json):
+    """Bisection on the compiled kernel for the fold and the cycle end, the orbit's torus for the Hopf point."""
+    fold, end, hopf = desync_json["thresholds"]
+    assert (fold["full_system_below"], fold["full_system_above"]) == ("locked", "drifting")
+    assert fold["full_system"] == pytest.approx(0.0168, rel=0.01)  # the full orbit's fold of cycles is at 0.01685
+    assert (end["full_system_below"], end["full_system_above"]) == ("drifting", "locked")
+    assert end["full_system"] == pytest.approx(0.0273, rel=0.01)
+    low, high = end["search"]["bracket"]
+    assert high - low <= 1.01e-3 * end["full_system"]
+    assert "Neimark" in hopf["method"] and hopf["full_system"] == pytest.approx(0.02997, abs=2e-4)
+    # The three edges keep their order on the full system: the window is (fold, cycle end).
+    assert fold["full_system"] < end["full_system"] < hopf["full_system"] < hopf["predicted"]
+
+
 def test_regions_list_coexisting_attractors_and_edges_snap_to_points():
     segments = [StableSegment(low=0.0, high=0.4, regime=Regime.PHASE_LOCKED),
                 StableSegment(low=0.3, high=1.0, regime=Regime.DRIFTING)]
@@ -98,22 +121,6 @@ def test_regions_list_coexisting_attractors_and_edges_snap_to_points():
     (edge,) = result.edges
     assert edge.value == 0.4 and edge.point is fold and edge.kind == "fold"
     assert result.regime_at(0.2) is Regime.PHASE_LOCKED and result.regime_at(0.9) is Regime.DRIFTING
-
-
-@pytest.mark.slow
-def test_the_full_system_decides_each_edge_of_the_desync_window(desync_study):
-    """Bisection on the compiled kernel for the fold and the cycle end, the orbit's torus for the Hopf point."""
-    by_kind = {entry.edge.kind: entry for entry in desync_study.thresholds}
-    fold, end, hopf = by_kind["fold"], by_kind["cycle_end"], by_kind["hopf"]
-    assert fold.search.below == "locked" and fold.search.above == "drifting"
-    assert fold.full_system == pytest.approx(0.0168, rel=0.01)  # the full system's fold of cycles is at 0.01685
-    assert end.search.below == "drifting" and end.search.above == "locked"
-    assert end.full_system == pytest.approx(0.0273, rel=0.01)
-    bracket = end.search.bracket
-    assert bracket[1] - bracket[0] <= 1.01e-3 * end.full_system
-    assert "Neimark" in hopf.method and hopf.full_system == pytest.approx(0.02997, abs=2e-4)
-    # The three edges keep their order on the full system: the window is (fold, cycle end).
-    assert fold.full_system < end.full_system < hopf.full_system < hopf.predicted
 
 
 @pytest.mark.slow

@@ -124,7 +124,8 @@ def test_analyze_json_has_the_documented_keys():
     result = run("analyze", "--law=-k*xdot0", "--problem", "examples/desync.toml", "--const", "k=0.05", "--json")
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
-    assert set(report) == {"law", "simplified", "equations", "state_names", "equilibria", "synchronised"}
+    assert set(report) == {"law", "simplified", "equations", "state_names", "equilibria", "synchronised",
+                           "warnings", "notes", "explanations"}
     assert report["law"] == "-k*xdot0" and report["simplified"] == "-0.05*xdot0"
     assert report["state_names"] == ["R0", "R1", "psi1"] and len(report["equations"]) == 3
     assert report["synchronised"] is True  # k = 0.05 damps oscillator 0, which locks to oscillator 1

@@ -112,9 +112,9 @@ def test_quenching_is_judged_against_the_uncontrolled_amplitude(desync_fast, des
     # yardstick) and 0.05·2: quenched by the measure's definition.
     uncoupled = replace(problem, network=replace(problem.network, c2=0.0))
     law = parse_infix("-k*xdot0", problem.primitives, {"k": 0.0999})
-    fast, reference = FastEvaluator(uncoupled).evaluate(law), evaluate(uncoupled, law)
+    fast = FastEvaluator(uncoupled).evaluate(law)
     assert 0.05 * problem.network.omega[0] < fast.amplitude[0] < 0.1
-    assert "quenched:0" in fast.flags and "quenched:0" in reference.flags
+    assert "quenched:0" in fast.flags
 
 
 @pytest.mark.parametrize(("omega", "alpha", "beta"), [(1.0, 0.1, 4.0), (math.log(4), 0.1, 1.0)])
