@@ -347,8 +347,11 @@ def _critical_lines(study: LawStudy) -> list[str]:
 def _regime_lines(study: LawStudy) -> list[str]:
     lines = []
     for regimes in study.regimes:
-        lines += [f"Regimes of the averaged system against {_label(regimes.parameter)} (from all attractors: "
-                  "phase-locked equilibria, libration and rotation cycles, the trivial state):", "",
+        source = ("the full system's periodic orbit: first-order averaging does not see this law"
+                  if study.blind is not None and regimes.parameter == study.law_parameter else
+                  "all attractors of the averaged system: phase-locked equilibria, libration and rotation cycles, "
+                  "the trivial state")
+        lines += [f"Regimes against {_label(regimes.parameter)} (from {source}):", "",
                   "| from | to | regime | attractors |", "|---|---|---|---|"]
         for region in regimes.regions:
             lines.append(f"| {region.low:.6g} | {region.high:.6g} | **{region.regime}** | "

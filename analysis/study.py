@@ -82,8 +82,8 @@ from .parameter_study import (
 )
 from .parameters import GAIN, continuation_parameters
 from .regimes import RegimeMap
-from .thresholds import ThresholdSettings
 from .symbolic import PreparedLaw, prepare_law
+from .thresholds import ThresholdSettings
 from .two_parameter import ContourData, contour_data, curves_of
 
 logger = logging.getLogger(__name__)

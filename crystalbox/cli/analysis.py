@@ -376,7 +376,8 @@ def _format_parameter_study(study) -> str:
         if study.harmonic.branch is not None:
             lines.append(f"harmonic balance continued in {name}: {study.harmonic.branch.message}")
     if study.regimes is not None:
-        lines.append("regimes (averaged system, from all attractors):")
+        lines.append("regimes (from all attractors of the averaged system)" if result is not None
+                     else "regimes (from the full system's periodic orbit: averaging does not see the parameter):")
         for region in study.regimes.regions:
             lines.append(f"  {name} in [{region.low:.6g}, {region.high:.6g}]: {region.regime}"
                          + (f" (attractors: {', '.join(map(str, region.attractors))})"
@@ -384,7 +385,7 @@ def _format_parameter_study(study) -> str:
     if study.thresholds:
         lines.append("thresholds (predicted -> full system):")
         for entry in study.thresholds:
-            full = f"{entry.full_system:.6g}" if entry.full_system == entry.full_system else "not located"
+            full = f"{entry.full_system:.6g}" if math.isfinite(entry.full_system) else "not located"
             lines.append(f"  {entry.edge.kind:<12} {name} = {entry.predicted:.8g} -> {full} "
                          f"({entry.edge.below} below, {entry.edge.above} above): {entry.method}")
     lines += [f"warning: {w}" for w in study.warnings] + [f"note: {n}" for n in study.notes]
