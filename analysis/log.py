@@ -89,6 +89,7 @@ SCHEMA: Mapping[str, Any] = {
             "description": "analysis.parameter_study.ThresholdEntry.to_json(): an edge of a region, predicted and "
                            "located on the full system",
             "properties": {"parameter": {"type": "string"}, "predicted": NUMBER_SCHEMA,
+                           "predicted_by": {"enum": ["averaged", "full_orbit", "harmonic_balance", "none"]},
                            "full_system": NUMBER_SCHEMA, "below": {"type": "string"}, "above": {"type": "string"},
                            "method": {"type": "string"}, "kind": {"type": "string"}, "located": {"type": "boolean"},
                            "averaging_error": NUMBER_SCHEMA, "status": {"type": ["string", "null"]},

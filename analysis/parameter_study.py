@@ -90,7 +90,10 @@ class ThresholdEntry:
 
     ``search`` is the direct-simulation search (None where the edge is not observable by
     simulation, or none was run); ``full_system`` its located value, or the value another
-    method found (``method`` says which), or NaN.
+    method found (``method`` says which), or NaN. ``predicted_by`` is what predicted the
+    edge (:attr:`~analysis.regimes.RegimeMap.source`, or ``none`` for one a scan of
+    simulations found): for a law averaging does not see, ``averaging_error`` is the error
+    of that prediction.
     """
 
     parameter: str
@@ -98,6 +101,7 @@ class ThresholdEntry:
     full_system: float
     method: str
     search: Threshold | None = None
+    predicted_by: str = "averaged"
 
     @property
     def predicted(self) -> float:
@@ -110,6 +114,7 @@ class ThresholdEntry:
         return {
             "parameter": self.parameter,
             "predicted": json_number(self.predicted),
+            "predicted_by": self.predicted_by,
             "full_system": json_number(self.full_system),
             "below": str(self.edge.below),
             "above": str(self.edge.above),
@@ -251,7 +256,8 @@ def cycles_of(problem: Problem, law: ControlLaw, polar: ContinuationProblem, res
             cycles.append(continue_cycle(problem, averaged_law(law, polar.parameter), polar, point, settings))
         except _ERRORS as error:
             failures.append(f"the cycle born at the Hopf point {result.parameter} = {point.value:.6g} could not "
-                            f"be continued: {error}")
+                            f"be continued ({error}): the regions next to it are decided without it, so one "
+                            "called drifting there may be a libration")
     return CycleFamily(parameter=result.parameter, cycles=tuple(cycles), failures=tuple(failures))
 
 
@@ -362,7 +368,7 @@ def harmonic_regimes(parameter: str, bounds: tuple[float, float], branch: Harmon
     edge = Edge(value=fold, below=below, above=above, point=None, located=True, cause="harmonic_balance_fold")
     regions = (Region(low=bounds[0], high=fold, regime=below, attractors=(below,)),
                Region(low=fold, high=bounds[1], regime=above, attractors=(above,)))
-    return RegimeMap(parameter=parameter, bounds=bounds, regions=regions, edges=(edge,))
+    return RegimeMap(parameter=parameter, bounds=bounds, regions=regions, edges=(edge,), source="harmonic_balance")
 
 
 def orbit_regimes(name: str, bounds: tuple[float, float], branch: OrbitBranch) -> RegimeMap | None:
@@ -396,7 +402,7 @@ def orbit_regimes(name: str, bounds: tuple[float, float], branch: OrbitBranch) -
                                      or abs(near.value - kept) <= 2.0 * gap + 1e-12):
                 segments.append(StableSegment(low=min(kept, near.value), high=max(kept, near.value),
                                               regime=Regime.PHASE_LOCKED))
-    return regime_map(name, bounds, segments, points)
+    return replace(regime_map(name, bounds, segments, points), source="full_orbit")
 
 
 def scanned_thresholds(problem: Problem, law: ControlLaw, name: str, bounds: tuple[float, float],
@@ -426,7 +432,7 @@ def scanned_thresholds(problem: Problem, law: ControlLaw, name: str, bounds: tup
     method = (f"no prediction{f' ({why})' if why else ''}: direct simulations at {samples} values over "
               f"[{bounds[0]:.4g}, {bounds[1]:.4g}], then ")
     return tuple(
-        ThresholdEntry(parameter=name, edge=Edge(value=math.nan, below=seen[ra], above=seen[rb], point=None,
+        ThresholdEntry(parameter=name, predicted_by="none", edge=Edge(value=math.nan, below=seen[ra], above=seen[rb], point=None,
                                                  located=False, cause="direct_scan"),
                        full_system=threshold.full_system, method=method + threshold.method, search=threshold)
         for (ra, rb, _), threshold in zip(searches, found, strict=True))
@@ -494,11 +500,11 @@ def thresholds_of(
                 value, method = math.nan, ("not observable by |ΔΩ|: both sides are frequency-locked (a libration "
                                            "keeps one mean frequency); the full system's Neimark–Sacker point "
                                            "of its periodic orbit marks it")
-            entries[index] = ThresholdEntry(parameter=name, edge=edge, full_system=value, method=method)
+            entries[index] = ThresholdEntry(parameter=name, predicted_by=regimes.source, edge=edge, full_system=value, method=method)
         elif evaluator is None:
-            entries[index] = ThresholdEntry(parameter=name, edge=edge, full_system=math.nan, method="no direct simulations run")
+            entries[index] = ThresholdEntry(parameter=name, predicted_by=regimes.source, edge=edge, full_system=math.nan, method="no direct simulations run")
         elif edge.value == 0.0 or not low < edge.value < high:
-            entries[index] = ThresholdEntry(parameter=name, edge=edge, full_system=math.nan,
+            entries[index] = ThresholdEntry(parameter=name, predicted_by=regimes.source, edge=edge, full_system=math.nan,
                                             method="not searched: the edge lies at 0 or on a bound of the range")
         else:
             searches.append((index, ThresholdSearch(predicted=edge.value, lower_regime=below, upper_regime=above)))
@@ -517,9 +523,9 @@ def thresholds_of(
         for (index, _), threshold in zip(searches, found, strict=True):
             edge = regimes.edges[index]
             if threshold is None:
-                entries[index] = ThresholdEntry(parameter=name, edge=edge, full_system=math.nan, method=failure)
+                entries[index] = ThresholdEntry(parameter=name, predicted_by=regimes.source, edge=edge, full_system=math.nan, method=failure)
             else:
-                entries[index] = ThresholdEntry(parameter=name, edge=edge, full_system=threshold.full_system,
+                entries[index] = ThresholdEntry(parameter=name, predicted_by=regimes.source, edge=edge, full_system=threshold.full_system,
                                                 method=threshold.method, search=threshold)
     return tuple(entries[i] for i in range(len(regimes.edges)))
 

@@ -114,12 +114,18 @@ class Edge:
 
 @dataclass(frozen=True, slots=True, kw_only=True)
 class RegimeMap:
-    """The regimes of the averaged system over ``bounds`` in ``parameter``."""
+    """The regimes over ``bounds`` in ``parameter``.
+
+    ``source`` says what decided them: ``averaged`` (the averaged system's attractors),
+    ``full_orbit`` (the full system's periodic orbit, for a law averaging does not see)
+    or ``harmonic_balance`` (the locked orbit's existence only).
+    """
 
     parameter: str
     bounds: tuple[float, float]
     regions: tuple[Region, ...]
     edges: tuple[Edge, ...]
+    source: str = "averaged"
 
     def regime_at(self, value: float) -> Regime | None:
         return next((r.regime for r in self.regions if r.low <= value <= r.high), None)

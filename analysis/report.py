@@ -338,7 +338,8 @@ def _critical_lines(study: LawStudy) -> list[str]:
         if entry.search is not None and entry.search.below is not None:
             seen = f" (full system: {entry.search.below} → {entry.search.above})"
         predicted = f"{entry.predicted:.8g}" if math.isfinite(entry.predicted) else "— (none)"
-        lines.append(f"| {_cell(_label(entry.parameter))} | {predicted} | {_cell(entry.edge.kind)} | "
+        what = entry.edge.kind + ("" if entry.predicted_by == "averaged" else f" ({entry.predicted_by})")
+        lines.append(f"| {_cell(_label(entry.parameter))} | {predicted} | {_cell(what)} | "
                      f"{entry.edge.below} → {entry.edge.above} | {_full_value(entry)}{seen} | {relative} | "
                      f"{_cell(entry.method)} |")
     return lines + [""]

@@ -89,7 +89,7 @@ def test_continue_json_has_regions_cycle_points_and_criticality(desync_json):
     assert all(-math.pi < p["state"][psi] <= math.pi for p in data["special_points"])
     assert all(-math.pi < row[psi] <= math.pi for branch in data["branches"] for row in branch["states"])
     (edge,) = [t for t in data["thresholds"] if t["kind"] == "cycle_end"]
-    assert edge["below"] == "drifting" and edge["above"] == "libration"
+    assert edge["below"] == "drifting" and edge["above"] == "libration" and edge["predicted_by"] == "averaged"
     assert edge["full_system_below"] == "drifting" and edge["full_system_above"] == "locked"
     assert {"predicted", "full_system", "below", "above", "method"} <= set(edge)
     assert any("averaging predicts" in note for note in data["notes"])
@@ -135,6 +135,7 @@ def test_a_law_averaging_cannot_see_gets_its_critical_gain_from_the_full_systems
     assert abs(frequencies[0] - 1.35738) > 0.01  # one harmonic (first order) does not get it
     (entry,) = study.thresholds
     assert entry.edge.kind == "cycle_fold" and entry.predicted == pytest.approx(0.48943, abs=1e-4)
+    assert entry.predicted_by == "full_orbit"
     assert (entry.edge.below, entry.edge.above) == ("drifting", "phase_locked")
     assert entry.search.below == "drifting" and entry.search.above == "locked"
     assert entry.full_system == pytest.approx(entry.predicted, rel=2e-3)
