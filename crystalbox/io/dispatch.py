@@ -666,8 +666,12 @@ class Dispatcher:
         state.cancel.cancel()
         state.cancel = Cancel()  # for the requests of a worker that becomes usable again
         handed_back: list[int] = []
-        inflight = sorted(state.inflight)
-        for request_id in inflight:
+        # A request counts as in flight while one of its tasks has no result: Zenoh ends a
+        # query a moment after its reply, and a worker that leaves in between lost nothing.
+        inflight = sorted(request_id for request_id in state.inflight if request_id in self._requests
+                          and any(t in self._tasks and t not in self._outcomes
+                                  for t in self._requests[request_id].task_ids))
+        for request_id in sorted(state.inflight):
             request = self._requests.get(request_id)
             if request is not None and not request.released:
                 request.released = True
