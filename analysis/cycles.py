@@ -168,7 +168,7 @@ class CycleSettings:
     epsilon: float = 0.02
     step: float = 0.02
     min_step: float = 1e-6
-    max_step: float = 0.05  # 0.15 let sin(xdot1) on the sync preset jump to another branch
+    max_step: float = 0.1  # 0.15 let sin(xdot1) on the sync preset jump to another branch
     max_steps: int = 200
     growth: float = 1.5
     max_turn: float = 0.5

@@ -186,13 +186,37 @@ def equilibrium_segments(result: ContinuationResult, quench_amplitudes: Sequence
 
 def trivial_segments(bounds: tuple[float, float], trivial_stable: Callable[[float], bool],
                      samples: int = 401) -> list[StableSegment]:
-    """Where the trivial state (every amplitude 0) is stable: amplitude death, a quenched regime."""
-    grid = np.linspace(bounds[0], bounds[1], samples)
+    """Where the trivial state (every amplitude 0) is stable: amplitude death, a quenched regime.
+
+    Sampled on ``samples`` values; each change of stability between two samples is then
+    located by bisection to 1e-12 of the range, so that the segment meets the end of the
+    locked branch that dies into the trivial state there (no sliver of another regime).
+    """
+    low, high = bounds
+    grid = np.linspace(low, high, samples)
     stable = [trivial_stable(float(v)) for v in grid]
     segments = []
+    start = float(low) if stable[0] else None
     for i in range(samples - 1):
-        if stable[i] and stable[i + 1]:
-            segments.append(StableSegment(low=float(grid[i]), high=float(grid[i + 1]), regime=Regime.QUENCHED))
+        if stable[i] == stable[i + 1]:
+            continue
+        a, b = float(grid[i]), float(grid[i + 1])
+        for _ in range(60):  # halves 2.5e-3 of the range to below 1e-12 of it
+            middle = 0.5 * (a + b)
+            if trivial_stable(middle) == stable[i]:
+                a = middle
+            else:
+                b = middle
+            if b - a <= 1e-12 * (high - low):
+                break
+        edge = 0.5 * (a + b)
+        if stable[i]:
+            segments.append(StableSegment(low=start, high=edge, regime=Regime.QUENCHED))
+            start = None
+        else:
+            start = edge
+    if start is not None:
+        segments.append(StableSegment(low=start, high=float(high), regime=Regime.QUENCHED))
     return segments
 
 

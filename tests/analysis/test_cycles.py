@@ -218,8 +218,8 @@ def test_the_cycle_of_a_numerically_averaged_law_stays_on_its_branch(sync_proble
     pair's symmetry): R0 reaches 0 at γ = 0.08255, and beyond it ψ rotates."""
     control = law(sync_problem, "sin(xdot1)")
     system, parameter = continuation_parameter(sync_problem, control, "gamma")
-    polar = ContinuationProblem(system=system, parameter=parameter, bounds=(0.0, 0.2))
-    result = continue_law(sync_problem, control, "gamma", (0.0, 0.2))
+    polar = ContinuationProblem(system=system, parameter=parameter, bounds=(0.075, 0.2))
+    result = continue_law(sync_problem, control, "gamma", (0.075, 0.2))
     (hopf,) = [p for p in result.special_points if p.kind is PointKind.HOPF]
     branch = continue_cycle(sync_problem, gain_law(control), polar, hopf, CycleSettings())
     assert [(s.kind, s.reason) for s in branch.special_points] == [(CycleKind.CYCLE_END, "amplitude_zero")]

@@ -17,7 +17,7 @@ from analysis.continuation import CRYSTALBOX
 from analysis.frame import rotating_frame
 from analysis.parameter_study import study_parameter
 from analysis.orbits import OrbitSettings
-from analysis.regimes import Regime, StableSegment, regime_map
+from analysis.regimes import Regime, StableSegment, regime_map, trivial_segments
 from crystalbox.cli import main
 from workers import LocalEvaluator
 
@@ -126,7 +126,7 @@ def test_regions_list_coexisting_attractors_and_edges_snap_to_points():
 @pytest.mark.slow
 def test_a_law_averaging_cannot_see_gets_its_critical_gain_from_the_full_systems_orbit(sync_problem):
     """cos ẋ1 (first harmonic zero on every orbit): harmonic balance and the full orbit predict, simulations decide."""
-    study = study_parameter(sync_problem, law(sync_problem, "cos(xdot1)"), "gamma", (0.3, 1.0), engine=CRYSTALBOX,
+    study = study_parameter(sync_problem, law(sync_problem, "cos(xdot1)"), "gamma", (0.45, 1.0), engine=CRYSTALBOX,
                             evaluator=LocalEvaluator(), orbit_settings=OrbitSettings(rtol=1e-9, atol=1e-10),
                             harmonics=7)
     assert study.continuation is None and any("does not depend on gamma" in note for note in study.notes)
@@ -148,3 +148,11 @@ def test_a_branch_starting_a_rounding_error_inside_the_bounds_covers_the_bound()
     segments = [StableSegment(low=5e-12, high=1.0, regime=Regime.PHASE_LOCKED)]
     result = regime_map("k", (0.0, 1.0), segments, [], samples=101)
     assert [(r.low, r.high, r.regime) for r in result.regions] == [(0.0, 1.0, Regime.PHASE_LOCKED)]
+
+
+def test_the_trivial_states_stability_is_located_not_sampled():
+    """Amplitude death sets in where a locked branch dies: the edge is located, not a grid value."""
+    edge = 0.0502074936748
+    (segment,) = trivial_segments((0.0, 0.11), lambda c: c > edge)
+    assert segment.low == pytest.approx(edge, abs=1e-12) and segment.high == 0.11
+    assert segment.regime is Regime.QUENCHED

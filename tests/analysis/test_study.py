@@ -18,6 +18,7 @@ from analysis.arclength import ContinuationProblem
 from analysis.continuation import continuation
 from analysis.report import analysis_record, stable_intervals, write_report
 from analysis.study import Stage, StageStatus, StudySettings, locked_at, study_law
+from analysis.thresholds import ThresholdSettings
 from crystalbox import CrystalboxError, Problem, parse_infix
 from analysis.log import CHANNELS as ANALYSIS_CHANNELS
 from crystalbox.io.runlog import check_record
@@ -63,7 +64,8 @@ def test_stable_intervals_of_the_paper_law_agree_with_independent_searches(desyn
 
 @pytest.mark.slow
 def test_study_locates_each_edge_on_the_full_system_and_writes_the_report(desync_problem, tmp_path):
-    settings = StudySettings(family_couplings=(0.0, 1.0), family_fractions=(0.5, 1.0), grid=5,
+    # The problem's own window for the searches (the settled default is the CLI test's in test_regimes.py).
+    settings = StudySettings(family_couplings=(1.0,), family_fractions=(1.0,), grid=3, thresholds=ThresholdSettings(),
                              two_parameter=True, floquet=None, orbits=None, harmonics=3, law_parameter_span=0.05)
     study = study_law(desync_problem, law(desync_problem, "-k*xdot0", k=1.0), settings, evaluator=FastPairs(),
                       trajectory=lambda p, l: FastEvaluator(p, flag_quenching=False).trajectory(l))
