@@ -61,7 +61,7 @@ import numpy as np
 from crystalbox import ConfigError, ControlLaw, Problem
 from crystalbox.records import json_number
 
-from .arclength import PseudoArclength
+from .arclength import PseudoArclength, check_arclength_steps
 from .equilibria import Stability
 from .floquet import (
     ClosedLoop,
@@ -169,21 +169,14 @@ class OrbitSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"OrbitSettings.{name} must be a positive number, got {value}")
-        if not 0 < self.min_step <= self.step <= self.max_step:
-            raise ValueError(f"OrbitSettings needs 0 < min_step <= step <= max_step, got {self.min_step}, "
-                             f"{self.step}, {self.max_step}: choose step between min_step and max_step")
+        check_arclength_steps(self)
         if not (math.isfinite(self.max_step) and self.max_step <= 1):
             raise ValueError(f"OrbitSettings.max_step must be at most 1 (the whole interval), got {self.max_step}")
-        if not (math.isfinite(self.growth) and self.growth >= 1):
-            raise ValueError(f"OrbitSettings.growth must be >= 1 (1 keeps the step fixed), got {self.growth}")
-        if not 0 < self.max_turn < math.pi / 2:
-            raise ValueError(f"OrbitSettings.max_turn must be in (0, pi/2) radians, got {self.max_turn}")
         if not (math.isfinite(self.max_period_ratio) and self.max_period_ratio > 1):
             raise ValueError(f"OrbitSettings.max_period_ratio must be > 1, got {self.max_period_ratio}")
         if not self.parameter_step < 0.1:
             raise ValueError(f"OrbitSettings.parameter_step must be below 0.1, got {self.parameter_step}")
-        for name, minimum in (("max_iterations", 2), ("easy_iterations", 1), ("max_steps", 1),
-                              ("max_location_iterations", 1)):
+        for name, minimum in (("max_iterations", 2), ("easy_iterations", 1), ("max_location_iterations", 1)):
             if getattr(self, name) < minimum:
                 raise ValueError(f"OrbitSettings.{name} must be >= {minimum}, got {getattr(self, name)}")
 
