@@ -328,7 +328,8 @@ def check_evaluate_batch(y0, t_samples, rtol, atol, max_steps, min_step, max_abs
                          sensor_ptr, sensor_idx, sensor_w,
                          ops, args, program_offsets, constants, constant_offsets,
                          robust, transient_start, amplitude_threshold, window_start,
-                         status, steps, rhs_calls, omega, amplitude) -> None:
+                         status, steps, rhs_calls, omega, amplitude,
+                         positions, work, stack, readings, pair) -> None:
     """Check the arguments of :func:`workers.kernel.evaluate_batch`, in its order, before it runs.
 
     Raises
@@ -337,10 +338,10 @@ def check_evaluate_batch(y0, t_samples, rtol, atol, max_steps, min_step, max_abs
         Naming the first argument whose type, dtype, shape or indices would let the
         kernel read or write outside an array.
     """
-    readings = _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
-                             n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                             sensor_ptr, sensor_idx, sensor_w)
-    _check_programs(ops, args, program_offsets, constants, constant_offsets, 2 * n, readings)
+    readings_count = _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                                   n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                                   sensor_ptr, sensor_idx, sensor_w)
+    _check_programs(ops, args, program_offsets, constants, constant_offsets, 2 * n, readings_count)
     count = program_offsets.shape[0] - 1
     n_samples = t_samples.shape[0]
     _check_scalar(robust, "robust", bool)
@@ -352,11 +353,27 @@ def check_evaluate_batch(y0, t_samples, rtol, atol, max_steps, min_step, max_abs
         _check_array(value, name, np.int64, (count,))
     for name, value in (("omega", omega), ("amplitude", amplitude)):
         _check_array(value, name, np.float64, (count, n))
+    _check_array(positions, "positions", np.float64, (n_samples, n))
+    longest = int(np.max(np.diff(program_offsets))) if count else 1
+    _check_scratch(n, sparse, longest, readings_count, work, stack, readings, pair)
+
+
+def _check_scratch(n, sparse, longest: int, readings_count: int, work, stack, readings, pair) -> None:
+    """Scratch space big enough for the kernel, and ``pair`` only where the pair version applies."""
+    _check_array(work, "work", np.float64, (kernel.WORK_ROWS, 2 * n))
+    _check_array(stack, "stack", np.float64, (None,))
+    _require(stack.shape[0] >= longest, f"kernel argument stack must hold {longest} values (the longest program)")
+    _check_array(readings, "readings", np.float64, (None,))
+    _require(readings.shape[0] >= max(readings_count, 1),
+             f"kernel argument readings must hold {max(readings_count, 1)} values")
+    _require(pair is None or (pair == kernel.PAIR and n == kernel.PAIR and not sparse and not isinstance(pair, bool)),
+             f"kernel argument pair must be None, or {kernel.PAIR} for {kernel.PAIR} oscillators coupled densely")
 
 
 def check_integrate(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
                     n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                    sensor_ptr, sensor_idx, sensor_w, ops, args, constants, positions) -> None:
+                    sensor_ptr, sensor_idx, sensor_w, ops, args, constants, positions,
+                    work, stack, readings, pair) -> None:
     """Check the arguments of :func:`workers.kernel.integrate`, in its order, before it runs.
 
     Raises
@@ -364,15 +381,16 @@ def check_integrate(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_stat
     KernelInputError
         As :func:`check_evaluate_batch`.
     """
-    readings = _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
-                             n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                             sensor_ptr, sensor_idx, sensor_w)
+    readings_count = _check_common(y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
+                                   n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
+                                   sensor_ptr, sensor_idx, sensor_w)
     _check_array(ops, "ops", np.int64, (None,))
     _check_array(constants, "constants", np.float64, (None,))
     _check_programs(ops, args, np.array([0, ops.shape[0]], dtype=np.int64), constants,
-                    np.array([0, constants.shape[0]], dtype=np.int64), 2 * n, readings)
+                    np.array([0, constants.shape[0]], dtype=np.int64), 2 * n, readings_count)
     _check_array(positions, "positions", np.float64, (t_samples.shape[0], None))
     _require(1 <= positions.shape[1] <= 2 * n, f"kernel argument positions must have 1 to {2 * n} columns")
+    _check_scratch(n, sparse, ops.shape[0], readings_count, work, stack, readings, pair)
 
 
 class FastEvaluator:
@@ -388,9 +406,14 @@ class FastEvaluator:
     dense_max_size
         Networks up to this size use the dense coupling product, larger ones the sparse
         form (:func:`network_arrays`); tests and benchmarks set it to compare the two.
+    pair_version
+        Two densely coupled oscillators run the kernel's version with constant sizes
+        (``pair`` of :func:`workers.kernel.integrate`); False runs the general one, for
+        tests and benchmarks that compare the two.
     """
 
-    def __init__(self, problem: Problem, *, flag_quenching: bool = True, dense_max_size: int = DENSE_MAX_SIZE) -> None:
+    def __init__(self, problem: Problem, *, flag_quenching: bool = True, dense_max_size: int = DENSE_MAX_SIZE,
+                 pair_version: bool = True) -> None:
         self.problem = problem
         network = problem.network
         self.arrays = network_arrays(network, problem.primitives.sensors, dense_max_size=dense_max_size)
@@ -412,6 +435,9 @@ class FastEvaluator:
         )
         self._positions = sensor_readout(problem.primitives.sensors, network).positions
         self._state_size = 2 * network.size
+        # the kernel's version with constant sizes, where it applies (kernel.integrate)
+        self._pair = (kernel.PAIR if pair_version and network.size == kernel.PAIR and not self.arrays.sparse
+                      else None)
         self._uncontrolled: np.ndarray | None = None
         if flag_quenching:
             (reference,) = self._run([compile_program(UNCONTROLLED, self._positions, self._state_size)])
@@ -439,14 +465,23 @@ class FastEvaluator:
         rhs_calls = np.empty(count, dtype=np.int64)
         omega = np.empty((count, size))
         amplitude = np.empty((count, size))
+        longest = max([len(p.ops) for p in programs], default=1)
         arguments = (
             self._y0, self._t_samples, *self._budget, *self._network_arrays,
             ops, args, program_offsets, constants, constant_offsets, *self._measure,
             status, steps, rhs_calls, omega, amplitude,
+            np.empty((len(self._t_samples), size)), *self._scratch(longest),
         )
         check_evaluate_batch(*arguments)
         kernel.evaluate_batch(*arguments)
         return [(int(status[b]), int(steps[b]), int(rhs_calls[b]), omega[b], amplitude[b]) for b in range(count)]
+
+    def _scratch(self, longest_program: int) -> tuple:
+        """The kernel's scratch arguments ``work, stack, readings, pair``: fresh per call,
+        so that calls from several threads do not share them."""
+        readings = max(self.arrays.sensor_ptr.shape[0] - 1, 1)
+        return (np.empty((kernel.WORK_ROWS, self._state_size)), np.empty(max(longest_program, 1)),
+                np.empty(readings), self._pair)
 
     def _score(self, law: ControlLaw, result: tuple) -> Evaluation:
         code, steps, rhs_calls, omega, amplitude = result
@@ -490,7 +525,7 @@ class FastEvaluator:
         size = self.problem.network.size
         states = np.empty((len(self._t_samples), 2 * size))
         arguments = (self._y0, self._t_samples, *self._budget, *self._network_arrays,
-                     program.ops, program.args, program.constants, states)
+                     program.ops, program.args, program.constants, states, *self._scratch(len(program.ops)))
         check_integrate(*arguments)
         code, steps, rhs_calls = kernel.integrate(*arguments)
         status = STATUS_BY_CODE[code]

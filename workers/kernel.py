@@ -31,6 +31,16 @@ Networks
 Measurement
     The frequency measures and amplitudes of :mod:`crystalbox.frequency`, computed on
     the samples inside the kernel; only the numbers leave it.
+Speed
+    The hot loop does no reference counting: the kernel is compiled without numba's
+    runtime (``_nrt=False``) and works on scratch arrays that the caller allocates
+    (with the runtime, every inlined right-hand side paid an atomic increment and
+    decrement per array argument: 60 % of the time). The right-hand side is inlined at
+    two call sites only (numba types inlined copies with the whole function, and each
+    copy cost seconds of compilation). The two-oscillator dense case has a version of
+    its own with constant sizes (``pair``). The law interpreter keeps the top of its
+    stack in a register. ``benchmarks/evaluator.py`` prints the cost of each part and
+    the ratio to a hand-written C build of the same computation.
 Failure
     Integer status codes, mapped onto :class:`crystalbox.IntegrationStatus` by
     ``workers.fast.STATUS_BY_CODE``: a non-finite state or control, a state beyond the
@@ -72,6 +82,12 @@ STEP_COLLAPSE = 4
 
 PACE_CHECK = 1000  # as the reference: steps between checks of the projected step count
 
+# Every compiled function: cached on disk, GIL released, IEEE semantics except that a*b + c
+# may be fused. The compute functions also run without numba's reference counting
+# (`_nrt=False`, see "Speed" above): they cannot allocate, so the entry points do.
+_COMPILED = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+_NO_RUNTIME = dict(_COMPILED, _nrt=False)
+
 # --- Dormand–Prince 5(4) tableau -------------------------------------------------------
 # (The stage times c_i are not needed: the controlled network is autonomous.)
 _A = np.array(
@@ -103,63 +119,68 @@ for _table in (_A, _B, _E, _P):
 
 
 # --- begin of code generated from crystalbox.primitives.FUNCTIONS by `python workers/kernel.py --write` ---
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
+@njit(**_NO_RUNTIME, inline="always")
 def control_value(ops, args, constants, y, readings, stack):
-    """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space."""
+    """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space
+    as long as the program (its entry 0 receives the meaningless value below the first leaf)."""
     top = -1
+    acc = 0.0
     for i in range(ops.shape[0]):
         op = ops[i]
         if op == OP_SENSOR:
             top += 1
-            stack[top] = y[args[i]]
+            stack[top] = acc
+            acc = y[args[i]]
         elif op == OP_CONST:
             top += 1
-            stack[top] = constants[args[i]]
+            stack[top] = acc
+            acc = constants[args[i]]
         elif op == OP_READING:
             top += 1
-            stack[top] = readings[args[i]]
+            stack[top] = acc
+            acc = readings[args[i]]
         elif op == 2:  # add
-            a = stack[top]  # reversed prefix order: the first operand is on top
-            b = stack[top - 1]
+            a = acc
+            b = stack[top]
             top -= 1
-            stack[top] = a + b
+            acc = a + b
         elif op == 3:  # sub
-            a = stack[top]  # reversed prefix order: the first operand is on top
-            b = stack[top - 1]
+            a = acc
+            b = stack[top]
             top -= 1
-            stack[top] = a - b
+            acc = a - b
         elif op == 4:  # mul
-            a = stack[top]  # reversed prefix order: the first operand is on top
-            b = stack[top - 1]
+            a = acc
+            b = stack[top]
             top -= 1
-            stack[top] = a * b
+            acc = a * b
         elif op == 5:  # neg
-            a = stack[top]
-            stack[top] = -a
+            a = acc
+            acc = -a
         elif op == 6:  # sin
-            a = stack[top]
-            stack[top] = math.sin(a)
+            a = acc
+            acc = math.sin(a)
         elif op == 7:  # cos
-            a = stack[top]
-            stack[top] = math.cos(a)
+            a = acc
+            acc = math.cos(a)
         elif op == 8:  # exp
-            a = stack[top]
-            stack[top] = math.exp(a)
+            a = acc
+            acc = math.exp(a)
         elif op == 10:  # tanh
-            a = stack[top]
-            stack[top] = math.tanh(a)
+            a = acc
+            acc = math.tanh(a)
         elif op == 11:  # pdiv
-            a = stack[top]  # reversed prefix order: the first operand is on top
-            b = stack[top - 1]
+            a = acc
+            b = stack[top]
             top -= 1
-            stack[top] = 1.0 if abs(b) < 1e-06 else a / b
+            acc = 1.0 if abs(b) < 1e-06 else a / b
         else:
             return math.nan
-    return stack[0]
+    return acc
 # --- end of generated code ---
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")
+@njit(**_NO_RUNTIME, inline="always")
 def _rhs(y, out, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
          sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
     """Controlled vector field into ``out``; returns False if the control is non-finite.
@@ -207,7 +228,7 @@ def _rhs(y, out, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_id
     return True
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+@njit(**_NO_RUNTIME, inline="always")
 def _ulp_above(t):
     """Distance from t to the next larger double, ``nextafter(t, inf) - t`` for t >= 0."""
     if t == 0.0:
@@ -216,7 +237,7 @@ def _ulp_above(t):
     return math.ldexp(1.0, exponent - 53)
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+@njit(**_NO_RUNTIME, inline="always")
 def _rms(values, scale):
     total = 0.0
     for i in range(values.shape[0]):
@@ -233,13 +254,26 @@ _A51, _A52, _A53, _A54 = _A[4, 0], _A[4, 1], _A[4, 2], _A[4, 3]
 _A61, _A62, _A63, _A64, _A65 = _A[5, 0], _A[5, 1], _A[5, 2], _A[5, 3], _A[5, 4]
 _B1, _B3, _B4, _B5, _B6 = _B[0], _B[2], _B[3], _B[4], _B[5]
 _E1, _E3, _E4, _E5, _E6, _E7 = _E[0], _E[2], _E[3], _E[4], _E[5], _E[6]
+_P10, _P11, _P12, _P13 = _P[0]  # (row 1, for K2, is zero)
+_P30, _P31, _P32, _P33 = _P[2]
+_P40, _P41, _P42, _P43 = _P[3]
+_P50, _P51, _P52, _P53 = _P[4]
+_P60, _P61, _P62, _P63 = _P[5]
+_P70, _P71, _P72, _P73 = _P[6]
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+# Rows of the scratch array ``work`` (WORK_ROWS × 2N) of :func:`integrate`.
+_K1, _K2, _K3, _K4, _K5, _K6, _K7, _Y, _Y_NEW, _STAGE, _ERROR, _SCALE = range(12)
+WORK_ROWS = 12
+PAIR = 2
+"""The network size with a version of its own (``pair`` argument of :func:`integrate`)."""
+
+
+@njit(**_NO_RUNTIME)
 def integrate(
     y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
     n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-    sensor_ptr, sensor_idx, sensor_w, ops, args, constants, positions,
+    sensor_ptr, sensor_idx, sensor_w, ops, args, constants, positions, work, stack, readings, pair,
 ):
     """Integrate one candidate; the samples of the state go into ``positions``.
 
@@ -247,53 +281,67 @@ def integrate(
     components at the sample times, so m = N gives the positions x(t_k) the measures
     need and m = 2N the whole state (x, ẋ) for trajectories. The columns are computed
     independently from the same dense output, so the first N are the same bits either way.
-    Returns ``(status, steps, rhs_calls)``. Mirrors the reference's loop order: step,
-    sample, bound check, end check, step budget and pace, minimum step.
+    Scratch space, from the caller: ``work`` (WORK_ROWS × 2N), ``stack`` (as long as the
+    program), ``readings`` (one per mean-field sensor, at least 1). ``pair`` is None for
+    any network, or ``PAIR`` for two oscillators with the dense coupling: then numba
+    compiles a second version in which the sizes are constants (unrolled loops, vector
+    instructions), 20 % faster for the paper's problems; each version is compiled when
+    first used. Returns ``(status, steps, rhs_calls)``. Mirrors the reference's loop
+    order: step, sample, bound check, end check, step budget and pace, minimum step.
     """
-    dim = 2 * n
+    if pair is None:
+        size = n
+        coupling_sparse = sparse
+    else:  # numba prunes the branch that the argument's type rules out
+        size = PAIR
+        coupling_sparse = False
+    dim = 2 * size
     stored = positions.shape[1]
     n_samples = t_samples.shape[0]
     t0 = t_samples[0]
     t_end = t_samples[n_samples - 1]
     span = t_end - t0
-    stack = np.empty(max(ops.shape[0], 1))
-    readings = np.empty(max(sensor_ptr.shape[0] - 1, 1))
-    k1 = np.empty(dim)
-    k2 = np.empty(dim)
-    k3 = np.empty(dim)
-    k4 = np.empty(dim)
-    k5 = np.empty(dim)
-    k6 = np.empty(dim)
-    k7 = np.empty(dim)
-    y = y0.copy()
-    y_new = np.empty(dim)
-    stage = np.empty(dim)
-    error = np.empty(dim)
-    scale = np.empty(dim)
-    q = np.empty(7)
+    k1 = work[_K1]
+    k2 = work[_K2]
+    k3 = work[_K3]
+    k4 = work[_K4]
+    k5 = work[_K5]
+    k6 = work[_K6]
+    k7 = work[_K7]
+    y = work[_Y]
+    y_new = work[_Y_NEW]
+    stage = work[_STAGE]
+    error = work[_ERROR]
+    scale = work[_SCALE]
+    for i in range(dim):
+        y[i] = y0[i]
     for j in range(stored):
         positions[0, j] = y[j]
     for k in range(1, n_samples):
         for j in range(stored):
             positions[k, j] = math.nan
-    rhs_calls = 1
-    if not _rhs(y, k1, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
-        return NON_FINITE, 0, rhs_calls
-
-    # Hairer's initial step (scipy's select_initial_step, error estimator order 4)
-    for i in range(dim):
-        scale[i] = atol + abs(y[i]) * rtol
-    d0 = _rms(y, scale)
-    d1 = _rms(k1, scale)
-    h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
-    h0 = min(h0, span)
-    for i in range(dim):
-        stage[i] = y[i] + h0 * k1[i]
-    rhs_calls += 1
-    if not _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
-        return NON_FINITE, 0, rhs_calls
+    # f(y0), then Hairer's initial step (scipy's select_initial_step, error estimator
+    # order 4) from f(y0 + h0 f(y0)); one call site, as for the stages below
+    d1 = 0.0
+    h0 = 0.0
+    rhs_calls = 0
+    for probe in range(2):
+        if probe == 0:
+            for i in range(dim):
+                stage[i] = y[i]
+        else:
+            for i in range(dim):
+                scale[i] = atol + abs(y[i]) * rtol
+            d0 = _rms(y, scale)
+            d1 = _rms(k1, scale)
+            h0 = 1e-6 if (d0 < 1e-5 or d1 < 1e-5) else 0.01 * d0 / d1
+            h0 = min(h0, span)
+            for i in range(dim):
+                stage[i] = y[i] + h0 * k1[i]
+        rhs_calls += 1
+        if not _rhs(stage, work[_K1 + probe], size, linear, alpha, alpha_beta, actuator, coupling_sparse, row_ptr, col_idx,
+                    values, uniform, sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
+            return NON_FINITE, 0, rhs_calls
     for i in range(dim):
         error[i] = k2[i] - k1[i]
     d2 = _rms(error, scale) / h0
@@ -319,39 +367,38 @@ def integrate(
                 t_new = t_end
             h = t_new - t
             h_abs = abs(h)
-            for i in range(dim):
-                stage[i] = y[i] + h * (_A21 * k1[i])
-            ok = _rhs(stage, k2, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
-            if ok:
-                for i in range(dim):
-                    stage[i] = y[i] + h * (_A31 * k1[i] + _A32 * k2[i])
-                ok = _rhs(stage, k3, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
-            if ok:
-                for i in range(dim):
-                    stage[i] = y[i] + h * (_A41 * k1[i] + _A42 * k2[i] + _A43 * k3[i])
-                ok = _rhs(stage, k4, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
-            if ok:
-                for i in range(dim):
-                    stage[i] = y[i] + h * (_A51 * k1[i] + _A52 * k2[i] + _A53 * k3[i] + _A54 * k4[i])
-                ok = _rhs(stage, k5, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
-            if ok:
-                for i in range(dim):
-                    stage[i] = y[i] + h * (_A61 * k1[i] + _A62 * k2[i] + _A63 * k3[i] + _A64 * k4[i] + _A65 * k5[i])
-                ok = _rhs(stage, k6, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
-            if ok:
-                for i in range(dim):
-                    y_new[i] = y[i] + h * (_B1 * k1[i] + _B3 * k3[i] + _B4 * k4[i] + _B5 * k5[i] + _B6 * k6[i])
-                ok = _rhs(y_new, k7, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-                sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack)
+            # Stages 2..7 through one call site: one inlined copy of the right-hand side
+            # instead of six (numba types the inlined copies with the whole function, so
+            # each copy cost seconds of compilation).
+            ok = True
+            for r in range(6):
+                if r == 0:
+                    for i in range(dim):
+                        stage[i] = y[i] + h * (_A21 * k1[i])
+                elif r == 1:
+                    for i in range(dim):
+                        stage[i] = y[i] + h * (_A31 * k1[i] + _A32 * k2[i])
+                elif r == 2:
+                    for i in range(dim):
+                        stage[i] = y[i] + h * (_A41 * k1[i] + _A42 * k2[i] + _A43 * k3[i])
+                elif r == 3:
+                    for i in range(dim):
+                        stage[i] = y[i] + h * (_A51 * k1[i] + _A52 * k2[i] + _A53 * k3[i] + _A54 * k4[i])
+                elif r == 4:
+                    for i in range(dim):
+                        stage[i] = y[i] + h * (_A61 * k1[i] + _A62 * k2[i] + _A63 * k3[i] + _A64 * k4[i] + _A65 * k5[i])
+                else:
+                    for i in range(dim):
+                        stage[i] = y[i] + h * (_B1 * k1[i] + _B3 * k3[i] + _B4 * k4[i] + _B5 * k5[i] + _B6 * k6[i])
+                if not _rhs(stage, work[r + 1], size, linear, alpha, alpha_beta, actuator, coupling_sparse, row_ptr, col_idx,
+                            values, uniform, sensor_ptr, sensor_idx, sensor_w, readings, ops, args, constants, stack):
+                    ok = False
+                    break
             rhs_calls += 6
             if not ok:
                 return NON_FINITE, steps, rhs_calls
             for i in range(dim):
+                y_new[i] = stage[i]
                 error[i] = h * (_E1 * k1[i] + _E3 * k3[i] + _E4 * k4[i] + _E5 * k5[i] + _E6 * k6[i] + _E7 * k7[i])
                 scale[i] = atol + max(abs(y[i]), abs(y_new[i])) * rtol
             error_norm = _rms(error, scale)
@@ -372,11 +419,15 @@ def integrate(
             x2 = x * x
             x3 = x2 * x
             x4 = x2 * x2
-            for m in range(7):
-                q[m] = _P[m, 0] * x + _P[m, 1] * x2 + _P[m, 2] * x3 + _P[m, 3] * x4
+            q1 = _P10 * x + _P11 * x2 + _P12 * x3 + _P13 * x4
+            q3 = _P30 * x + _P31 * x2 + _P32 * x3 + _P33 * x4
+            q4 = _P40 * x + _P41 * x2 + _P42 * x3 + _P43 * x4
+            q5 = _P50 * x + _P51 * x2 + _P52 * x3 + _P53 * x4
+            q6 = _P60 * x + _P61 * x2 + _P62 * x3 + _P63 * x4
+            q7 = _P70 * x + _P71 * x2 + _P72 * x3 + _P73 * x4
             for j in range(stored):
                 positions[next_sample, j] = y[j] + h * (
-                    q[0] * k1[j] + q[2] * k3[j] + q[3] * k4[j] + q[4] * k5[j] + q[5] * k6[j] + q[6] * k7[j]
+                    q1 * k1[j] + q3 * k3[j] + q4 * k4[j] + q5 * k5[j] + q6 * k6[j] + q7 * k7[j]
                 )
             next_sample += 1
         for i in range(dim):
@@ -394,7 +445,7 @@ def integrate(
             return STEP_COLLAPSE, steps, rhs_calls
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+@njit(**_NO_RUNTIME)
 def measure(t_samples, positions, robust, transient_start, amplitude_threshold, window_start, omega, amplitude):
     """Observed frequencies and amplitudes into ``omega`` and ``amplitude`` (see crystalbox.frequency)."""
     n_samples, n = positions.shape
@@ -439,7 +490,7 @@ def measure(t_samples, positions, robust, transient_start, amplitude_threshold, 
             omega[j] = math.nan
 
 
-@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+@njit(**_NO_RUNTIME)
 def evaluate_batch(
     y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
     n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
@@ -447,21 +498,24 @@ def evaluate_batch(
     ops, args, program_offsets, constants, constant_offsets,
     robust, transient_start, amplitude_threshold, window_start,
     status, steps, rhs_calls, omega, amplitude,
+    positions, work, stack, readings, pair,
 ):
     """Integrate and measure candidates one after another, in one call.
 
     Candidate b's program is ``ops[program_offsets[b]:program_offsets[b + 1]]`` (and
     ``args``), its constants ``constants[constant_offsets[b]:constant_offsets[b + 1]]``.
-    Results go into the per-candidate output arrays.
+    Results go into the per-candidate output arrays. Scratch space as for
+    :func:`integrate`, with ``positions`` of shape (n_samples, N) and ``stack`` as long as
+    the longest program.
     """
-    positions = np.empty((t_samples.shape[0], n))
     for b in range(program_offsets.shape[0] - 1):
         p0, p1 = program_offsets[b], program_offsets[b + 1]
         c0, c1 = constant_offsets[b], constant_offsets[b + 1]
         code, taken, calls = integrate(
             y0, t_samples, rtol, atol, max_steps, min_step, max_abs_state,
             n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_idx, values, uniform,
-            sensor_ptr, sensor_idx, sensor_w, ops[p0:p1], args[p0:p1], constants[c0:c1], positions,
+            sensor_ptr, sensor_idx, sensor_w, ops[p0:p1], args[p0:p1], constants[c0:c1],
+            positions, work, stack, readings, pair,
         )
         status[b] = code
         steps[b] = taken
@@ -486,42 +540,48 @@ def dispatch_source() -> str:
 
     Each function primitive becomes one case ``op == opcode`` whose body is its
     ``kernel`` expression of ``a`` (the first operand, on top of the stack) and ``b``.
-    An opcode no case knows returns NaN, so a program the kernel cannot run fails as a
-    non-finite control instead of giving a wrong number.
+    The top of the stack lives in the local ``acc`` (a register), the rest in
+    ``stack[1..top]``: a unary function never touches memory, a leaf spills the old
+    top, a binary function pops its second operand. An opcode no case knows returns
+    NaN, so a program the kernel cannot run fails as a non-finite control instead of
+    giving a wrong number.
     """
     lines = [
         _BEGIN,
-        '@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, inline="always")',
+        '@njit(**_NO_RUNTIME, inline="always")',
         "def control_value(ops, args, constants, y, readings, stack):",
-        '    """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space."""',
+        '    """Run a control-law program on the state ``y`` and the sensor ``readings``; ``stack`` is scratch space',
+        '    as long as the program (its entry 0 receives the meaningless value below the first leaf)."""',
         "    top = -1",
+        "    acc = 0.0",
         "    for i in range(ops.shape[0]):",
         "        op = ops[i]",
         "        if op == OP_SENSOR:",
         "            top += 1",
-        "            stack[top] = y[args[i]]",
+        "            stack[top] = acc",
+        "            acc = y[args[i]]",
         "        elif op == OP_CONST:",
         "            top += 1",
-        "            stack[top] = constants[args[i]]",
+        "            stack[top] = acc",
+        "            acc = constants[args[i]]",
         "        elif op == OP_READING:",
         "            top += 1",
-        "            stack[top] = readings[args[i]]",
+        "            stack[top] = acc",
+        "            acc = readings[args[i]]",
     ]
     for function in FUNCTIONS.values():
         lines.append(f"        elif op == {function.opcode}:  # {function.name}")
-        if function.arity == 1:
-            lines.append("            a = stack[top]")
-        else:
+        lines.append("            a = acc")
+        if function.arity != 1:
             lines += [
-                "            a = stack[top]  # reversed prefix order: the first operand is on top",
-                "            b = stack[top - 1]",
+                "            b = stack[top]",
                 "            top -= 1",
             ]
-        lines.append(f"            stack[top] = {function.kernel}")
+        lines.append(f"            acc = {function.kernel}")
     lines += [
         "        else:",
         "            return math.nan",
-        "    return stack[0]",
+        "    return acc",
         _END,
     ]
     return "\n".join(lines) + "\n"

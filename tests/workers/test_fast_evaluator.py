@@ -22,12 +22,12 @@ from crystalbox import (
     make_law,
     parse_infix,
 )
-from crystalbox.corpus import DESYNC_TABLE, SYNC_TABLE_LAWS, random_laws
+from crystalbox.corpus import DESYNC_TABLE, SYNC_TABLE_LAWS, random_laws, table_laws
 from crystalbox.evaluation import uncontrolled_amplitudes, with_measure
 from crystalbox.expression import law_function
 from crystalbox.primitives import FUNCTIONS
 from workers import kernel
-from workers.fast import FastEvaluator, KernelInputError, Program, compile_program, warm_up
+from workers.fast import FastEvaluator, KernelInputError, Program, check_integrate, compile_program, warm_up
 
 EVERYTHING = Primitives(functions=tuple(FUNCTIONS), sensors=("x0", "x1", "xdot0", "xdot1"), constants=("k", "c"))
 POSITIONS = {"x0": 0, "x1": 1, "xdot0": 2, "xdot1": 3}
@@ -286,3 +286,62 @@ def test_the_kernel_edge_refuses_a_program_that_would_leave_its_buffers(sync_con
     if ops:
         with pytest.raises(KernelInputError, match=message):
             evaluator._trajectory_of(program)
+
+
+def test_the_pair_version_gives_the_general_versions_bits(sync_config):
+    """The kernel's two-oscillator version (constant sizes) is the same arithmetic as the general one."""
+    problem = replace(sync_config.problem, simulation=replace(sync_config.problem.simulation, t_end=300.0,
+                                                              n_samples=3000))
+    pair = FastEvaluator(problem)
+    general = FastEvaluator(problem, pair_version=False)
+    assert pair._pair == kernel.PAIR and general._pair is None
+    laws = table_laws(problem.primitives) + random_laws(problem.primitives, 40, seed=17)
+    for a, b in zip(pair.evaluate_many(laws), general.evaluate_many(laws), strict=True):
+        assert (a.steps, a.rhs_calls, a.penalty, a.flags) == (b.steps, b.rhs_calls, b.penalty, b.flags)
+        assert np.array_equal(a.omega, b.omega, equal_nan=True) and np.array_equal(a.amplitude, b.amplitude,
+                                                                                    equal_nan=True)
+    for law in laws[:4]:
+        assert np.array_equal(pair.trajectory(law).states, general.trajectory(law).states, equal_nan=True)
+
+
+@pytest.mark.parametrize("position, value, message", [
+    (-4, np.empty((kernel.WORK_ROWS - 1, 4)), "kernel argument work must have shape"),
+    (-4, np.empty((kernel.WORK_ROWS, 2)), "kernel argument work must have shape"),
+    (-3, np.empty(1), "kernel argument stack must hold 2 values"),
+    (-2, np.empty(0), "kernel argument readings must hold 1 values"),
+    (-1, 3, "kernel argument pair must be None, or 2"),
+    (-1, True, "kernel argument pair must be None, or 2"),
+])
+def test_the_kernel_edge_refuses_scratch_space_too_small(sync_config, position, value, message):
+    """The kernel writes its stages, stack and readings into the caller's arrays: their sizes are checked."""
+    problem = replace(sync_config.problem, simulation=replace(sync_config.problem.simulation, t_end=10.0,
+                                                              n_samples=100))
+    evaluator = FastEvaluator(problem, flag_quenching=False)
+    program = compile_program(parse_infix("-xdot0", problem.primitives), evaluator._positions,
+                              evaluator._state_size)
+    states = np.empty((100, 4))
+    arguments = [evaluator._y0, evaluator._t_samples, *evaluator._budget, *evaluator._network_arrays,
+                 program.ops, program.args, program.constants, states, *evaluator._scratch(len(program.ops))]
+    check_integrate(*arguments)  # as the evaluator passes them
+    arguments[position] = value
+    with pytest.raises(KernelInputError, match=message):
+        check_integrate(*arguments)
+
+
+def test_the_pair_version_is_refused_for_another_network(sync_config):
+    network = sync_config.problem.network
+    three = OscillatorNetwork(omega=(1.0, 1.1, 1.2), alpha=(0.1,) * 3, beta=(1.0,) * 3, c1=0.0, c2=0.02,
+                              kappa=((0.0,) * 3,) * 3, epsilon=((-1.0, 1.0, 0.0), (1.0, -2.0, 1.0), (0.0, 1.0, -1.0)),
+                              actuator=(1.0, 1.0, 1.0), x_initial=(1.0,) * 3, xdot_initial=(0.0,) * 3)
+    assert network.size == 2
+    problem = replace(sync_config.problem, network=three,
+                      simulation=replace(sync_config.problem.simulation, t_end=10.0, n_samples=100))
+    evaluator = FastEvaluator(problem, flag_quenching=False)
+    assert evaluator._pair is None
+    program = compile_program(parse_infix("-xdot0", problem.primitives), evaluator._positions,
+                              evaluator._state_size)
+    scratch = list(evaluator._scratch(len(program.ops)))
+    scratch[-1] = kernel.PAIR
+    with pytest.raises(KernelInputError, match="kernel argument pair must be None"):
+        check_integrate(evaluator._y0, evaluator._t_samples, *evaluator._budget, *evaluator._network_arrays,
+                        program.ops, program.args, program.constants, np.empty((100, 6)), *scratch)
