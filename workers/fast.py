@@ -148,6 +148,12 @@ def network_arrays(network: OscillatorNetwork, sensors: Sequence[str], *, dense_
     )
 
 
+def kernel_version(arrays: NetworkArrays) -> int | None:
+    """The ``pair`` argument of :func:`workers.kernel.integrate` for a network: ``kernel.PAIR``
+    (the version with constant sizes) for two densely coupled oscillators, else None."""
+    return kernel.PAIR if arrays.size == kernel.PAIR and not arrays.sparse else None
+
+
 def compile_program(law: ControlLaw, sensor_positions: Mapping[str, int], state_size: int | None = None) -> Program:
     """Translate a law's tokens into a kernel program (no code generation, no eval).
 
@@ -366,7 +372,8 @@ def _check_scratch(n, sparse, longest: int, readings_count: int, work, stack, re
     _check_array(readings, "readings", np.float64, (None,))
     _require(readings.shape[0] >= max(readings_count, 1),
              f"kernel argument readings must hold {max(readings_count, 1)} values")
-    _require(pair is None or (pair == kernel.PAIR and n == kernel.PAIR and not sparse and not isinstance(pair, bool)),
+    _require(pair is None or (isinstance(pair, (int, np.integer)) and not isinstance(pair, (bool, np.bool_))
+                              and pair == kernel.PAIR and n == kernel.PAIR and not sparse),
              f"kernel argument pair must be None, or {kernel.PAIR} for {kernel.PAIR} oscillators coupled densely")
 
 
@@ -435,9 +442,7 @@ class FastEvaluator:
         )
         self._positions = sensor_readout(problem.primitives.sensors, network).positions
         self._state_size = 2 * network.size
-        # the kernel's version with constant sizes, where it applies (kernel.integrate)
-        self._pair = (kernel.PAIR if pair_version and network.size == kernel.PAIR and not self.arrays.sparse
-                      else None)
+        self._pair = kernel_version(self.arrays) if pair_version else None
         self._uncontrolled: np.ndarray | None = None
         if flag_quenching:
             (reference,) = self._run([compile_program(UNCONTROLLED, self._positions, self._state_size)])
@@ -551,29 +556,41 @@ def fast_trajectory(problem: Problem) -> Callable[[ControlLaw], Trajectory]:
     in the background pays for that there. The function returned is thread-safe (the
     kernel releases the GIL), so several trajectories can be computed at once.
     """
-    _tiny_problem_evaluator().trajectory(UNCONTROLLED)
+    warm_up(problem)
     return FastEvaluator(problem, flag_quenching=False).trajectory
 
 
-def _tiny_problem_evaluator() -> FastEvaluator:
-    single = OscillatorNetwork(
-        omega=(1.0,), alpha=(0.1,), beta=(1.0,), c1=0.0, c2=0.0, kappa=((0.0,),), epsilon=((0.0,),),
-        actuator=(1.0,), x_initial=(1.0,), xdot_initial=(0.0,),
+def _tiny_problem_evaluator(size: int) -> FastEvaluator:
+    """A problem of ``size`` uncoupled oscillators over one time unit: what compiles a kernel version quickly."""
+    network = OscillatorNetwork(
+        omega=(1.0,) * size, alpha=(0.1,) * size, beta=(1.0,) * size, c1=0.0, c2=0.0,
+        kappa=((0.0,) * size,) * size, epsilon=((0.0,) * size,) * size,
+        actuator=(1.0,) * size, x_initial=(1.0,) * size, xdot_initial=(0.0,) * size,
     )
     tiny = Problem(
-        name="warm-up", network=single, primitives=Primitives(sensors=("xdot0",)),
+        name="warm-up", network=network, primitives=Primitives(sensors=("xdot0",)),
         simulation=SimulationSettings(t_end=1.0, n_samples=3),
     )
     return FastEvaluator(tiny, flag_quenching=False)
 
 
-def warm_up() -> float:
+def warm_up(problem: Problem | None = None) -> float:
     """Compile the kernel, or load it from numba's cache, and return the seconds it took.
 
     Workers call this at start so that the first candidate does not pay for compilation.
+    With a problem, only the kernel version it runs (:func:`kernel_version`); without one
+    (a worker, which learns its problems from requests), both versions.
     """
     started = time.perf_counter()
-    _tiny_problem_evaluator().evaluate(UNCONTROLLED)
+    if problem is None:
+        sizes = [1, kernel.PAIR]
+    else:
+        pair = kernel_version(network_arrays(problem.network, problem.primitives.sensors)) is not None
+        sizes = [kernel.PAIR if pair else 1]
+    for size in sizes:
+        evaluator = _tiny_problem_evaluator(size)
+        evaluator.evaluate(UNCONTROLLED)
+        evaluator.trajectory(UNCONTROLLED)
     elapsed = time.perf_counter() - started
     logger.info("evaluation kernel ready in %.2f s", elapsed)
     return elapsed

@@ -83,10 +83,9 @@ STEP_COLLAPSE = 4
 PACE_CHECK = 1000  # as the reference: steps between checks of the projected step count
 
 # Every compiled function: cached on disk, GIL released, IEEE semantics except that a*b + c
-# may be fused. The compute functions also run without numba's reference counting
-# (`_nrt=False`, see "Speed" above): they cannot allocate, so the entry points do.
-_COMPILED = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-_NO_RUNTIME = dict(_COMPILED, _nrt=False)
+# may be fused, and no numba runtime (see "Speed" above): nothing here allocates, the
+# callers pass the scratch arrays.
+_NO_RUNTIME = dict(cache=True, nogil=True, error_model="numpy", fastmath={"contract"}, _nrt=False)
 
 # --- Dormand–Prince 5(4) tableau -------------------------------------------------------
 # (The stage times c_i are not needed: the controlled network is autonomous.)

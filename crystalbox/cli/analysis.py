@@ -319,7 +319,7 @@ def analyze_command(args: argparse.Namespace) -> int:
 
         problem = apply_overrides(problem, dict(args.overrides))
         warnings = analyze(problem, law).warnings
-        warm_up()
+        warm_up(problem)
         with _evaluator(args.connect, args.namespace) as evaluator:
             study = study_parameter(problem, law, args.continue_in, args.range, engine=ENGINES[args.engine](),
                                     evaluator=evaluator, warnings=warnings)
@@ -333,7 +333,7 @@ def analyze_command(args: argparse.Namespace) -> int:
         from ..records import json_data
 
         problem = apply_overrides(problem, dict(args.overrides))
-        warm_up()
+        warm_up(problem)
         settings = _service_settings(args.quick, args.laws, engine=ENGINES[args.engine]())
         with _evaluator(args.connect, args.namespace) as evaluator:
             study = study_law(problem, law, settings.study, evaluator=evaluator, trajectory=_trajectory,

@@ -101,7 +101,7 @@ def _local_evaluations(problem, laws, evaluator: str):
     if evaluator == "fast":
         from workers.fast import FastEvaluator, warm_up
 
-        warm_up()
+        warm_up(problem)
         score = FastEvaluator(problem).evaluate
     else:
         uncontrolled_amplitudes(problem)
