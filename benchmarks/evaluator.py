@@ -1,40 +1,271 @@
-"""Milliseconds per candidate: the compiled kernel against scipy with a Python right-hand side.
+"""Milliseconds per candidate: the compiled kernel against hand-written C (and, optionally, scipy).
 
-All three evaluators integrate the same candidates of one preset at the same tolerance
-(the kernel's, rtol 1e-6 / atol 1e-9 by default) on one core, in one run:
+Everything is measured in one run, on one core, at the kernel's tolerance (rtol 1e-6 /
+atol 1e-9 by default); times are wall-clock medians.
 
-- ``kernel``: workers' compiled Dormand–Prince 5(4) (median of ``--repeat`` runs);
-- ``ode_dopri5``: ``scipy.integrate.ode("dopri5")`` integrating sample to sample, what
-  the paper (Glyph) ran;
-- ``rk45``: ``scipy.integrate.solve_ivp(method="RK45", t_eval=samples)``.
+1. The two benchmark laws, ``-xdot0`` on examples/sync.toml and
+   ``cos(exp(xdot1 + cos(cos(xdot0))))`` on examples/desync.toml: milliseconds of
+   ``FastEvaluator(problem, flag_quenching=False).evaluate(law)`` (the pair version and the
+   general one, ``pair_version=False``) against benchmarks/dopri5_pair.c, the same
+   Dormand–Prince with the law compiled into the right-hand side, built with
+   ``cc -O3 -march=native -ffp-contract=fast``. Kernel and C runs alternate, one of each
+   per round, so that load on the machine falls on both. The C build must take exactly the
+   kernel's steps and right-hand-side calls and measure the same frequencies (to 1e-12);
+   a difference prints a MISMATCH line.
+2. A batch of 64 laws on examples/sync.toml (the paper's table laws, then seeded random
+   trees from its initialiser): ``evaluate_many(laws)`` in one call against the C build
+   with the same laws generated into a header (:func:`law_header`), all laws in one process.
+3. The kernel's first call in a fresh process, with an empty numba cache (compilation)
+   and a warm one (cache load), for the general version (``warm_up()``) and the pair one.
+4. With ``--baselines K``: the first K table laws through ``scipy.integrate.ode("dopri5")``
+   sample to sample (what the paper ran) and ``solve_ivp(method="RK45")``, with
+   crystalbox's Python right-hand side (seconds per law each).
 
-The Python right-hand side is crystalbox's reference one (``controlled_rhs``). The
-corpus is the paper's table laws plus seeded random trees from its initialiser. Also
-printed: the kernel's first-call time with an empty numba cache (compilation) and with a
-warm one (cache load), each measured in a fresh process.
+Without a C compiler (``cc``) the C parts are skipped with a message. Ratios are
+kernel / C of the medians (and, for a machine shared with other work, of the fastest
+runs); targets: <= 1.3 (law 1), <= 1.2 (law 2), <= 1.0 (batch), first call <= 10 s
+with an empty cache and <= 0.5 s with a warm one.
 
-    python benchmarks/evaluator.py --preset examples/sync.toml --random 20
+    python benchmarks/evaluator.py
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import os
+import shutil
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
 import warnings
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 from scipy.integrate import ode, solve_ivp
 
-from crystalbox import load_config
+from crystalbox import ControlLaw, FrequencyMeasure, Problem, load_config, parse_infix
 from crystalbox.corpus import random_laws, table_laws
+from crystalbox.frequency import amplitude_window_start, transient_start
+from crystalbox.model import sensor_readout
+from crystalbox.primitives import FUNCTIONS
 from crystalbox.simulation import _Stop, controlled_rhs
 from workers.fast import FastEvaluator, warm_up
 
+C_SOURCE = Path(__file__).with_name("dopri5_pair.c")
+C_FLAGS = ("-O3", "-march=native", "-ffp-contract=fast")
+
+# (preset, formula, index of the law built into dopri5_pair.c, target kernel / C)
+BENCHMARK_LAWS = (
+    ("examples/sync.toml", "-xdot0", 0, 1.3),
+    ("examples/desync.toml", "cos(exp(xdot1 + cos(cos(xdot0))))", 1, 1.2),
+)
+BATCH_PRESET = "examples/sync.toml"
+BATCH_TARGET = 1.0
+EMPTY_CACHE_TARGET_S = 10.0
+WARM_CACHE_TARGET_S = 0.5
+OMEGA_TOLERANCE = 1e-12
+
+# The C form of each primitive, keyed by its `kernel` expression in crystalbox.primitives
+# (a = first operand): a primitive whose kernel expression changed has no entry here and
+# stops the header's generation instead of being translated wrongly.
+C_FORMS = {
+    "a + b": "{a} + {b}",
+    "a - b": "{a} - {b}",
+    "a * b": "{a} * {b}",
+    "-a": "-{a}",
+    "math.sin(a)": "sin({a})",
+    "math.cos(a)": "cos({a})",
+    "math.exp(a)": "exp({a})",
+    "math.tanh(a)": "tanh({a})",
+    "1.0 if abs(b) < 1e-06 else a / b": "fabs({b}) < 1e-06 ? 1.0 : {a} / {b}",
+}
+# The kernel interprets a law one operation at a time, so a product inside a law is
+# rounded before it is added: an empty asm with the product in a vector register keeps
+# cc from fusing it into an fma (gcc ignores `#pragma STDC FP_CONTRACT`).
+_HEADER_PREAMBLE = """\
+/* Generated by benchmarks/evaluator.py from crystalbox token lists; do not edit. */
+#if defined(__x86_64__) || defined(__i386__)
+#define ROUNDED(v) __asm__("" : "+x"(v))
+#elif defined(__aarch64__)
+#define ROUNDED(v) __asm__("" : "+w"(v))
+#else
+#define ROUNDED(v) ((void)0) /* products may be fused here: counts can differ from the kernel's */
+#endif
+"""
+
+
+# --- the C build ---------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class CResult:
+    """One line of the C program: its status code, counts, measures and median seconds."""
+
+    status: int
+    steps: int
+    rhs_calls: int
+    omega: tuple[float, float]
+    amplitude: tuple[float, float]
+    seconds: float
+
+
+def build_c(directory: str, header: str | None = None) -> str:
+    """Compile dopri5_pair.c (with the laws of ``header`` if given) into ``directory``; the binary's path."""
+    binary = os.path.join(directory, "dopri5_pair" if header is None else "dopri5_laws")
+    command = ["cc", *C_FLAGS, "-o", binary, str(C_SOURCE), "-lm"]
+    if header is not None:
+        command.insert(1, f'-DLAW_HEADER="{header}"')
+    subprocess.run(command, check=True, capture_output=True, text=True)
+    return binary
+
+
+def c_input(problem: Problem, evaluator: FastEvaluator, law_index: int, repeats: int) -> str:
+    """The C program's stdin for ``problem`` (see the header of dopri5_pair.c); -1: every law."""
+    arrays = evaluator.arrays
+    if arrays.size != 2 or arrays.sparse:
+        raise ValueError("dopri5_pair.c integrates two densely coupled oscillators only")
+    simulation = problem.simulation
+    measure = problem.measure
+    numbers = [
+        law_index, repeats, *problem.network.omega, *arrays.alpha, *arrays.alpha_beta, *arrays.actuator,
+        *arrays.linear.ravel(), *problem.network.initial_state(),
+        simulation.t_start, simulation.t_end, simulation.n_samples, problem.kernel.rtol, problem.kernel.atol,
+        simulation.max_steps, simulation.min_step, simulation.max_abs_state,
+        int(measure.kind is FrequencyMeasure.ROBUST), transient_start(simulation.n_samples, measure.transient_fraction),
+        measure.amplitude_threshold, amplitude_window_start(simulation.n_samples, measure.amplitude_window_fraction),
+    ]
+    return " ".join(repr(float(x)) if isinstance(x, (float, np.floating)) else str(int(x)) for x in numbers)
+
+
+def run_c(binary: str, stdin: str) -> list[CResult]:
+    """Run the C program once; one result per law it ran."""
+    out = subprocess.run([binary], input=stdin, capture_output=True, text=True, check=True).stdout
+    results = []
+    for line in out.splitlines():
+        fields = line.split()
+        results.append(CResult(status=int(fields[0]), steps=int(fields[1]), rhs_calls=int(fields[2]),
+                               omega=(float(fields[3]), float(fields[4])),
+                               amplitude=(float(fields[5]), float(fields[6])), seconds=float(fields[7])))
+    return results
+
+
+def c_literal(value: float) -> str:
+    """An exact C literal for a double (hexadecimal significand)."""
+    if math.isnan(value):
+        return "NAN"
+    if math.isinf(value):
+        return "INFINITY" if value > 0 else "(-INFINITY)"
+    return f"({value.hex()})"
+
+
+def law_body(law: ControlLaw, sensor_positions: dict[str, int], state_size: int) -> list[str]:
+    """C statements computing ``law`` from ``y`` and returning it, one temporary per operation.
+
+    The law's tokens (prefix order) are read as workers.fast.compile_program reads them:
+    a subtree without sensors is folded here, with the registry's scalar form, into the
+    very double the kernel folds it to; every other operation becomes the C form of its
+    kernel expression (:data:`C_FORMS`), a product kept from fusing (``ROUNDED``).
+    """
+    values = law.constant_values
+    lines: list[str] = []
+    stack: list[tuple[float | None, str]] = []  # per subtree: its value if constant, else its C name
+    for token in reversed(law.tokens):
+        if isinstance(token, float):
+            stack.append((token, ""))
+        elif token in values:
+            stack.append((float(values[token]), ""))
+        elif token in FUNCTIONS:
+            function = FUNCTIONS[token]
+            children = [stack.pop() for _ in range(function.arity)]  # first operand first
+            if all(value is not None for value, _ in children):
+                stack.append((float(function.scalar(*(value for value, _ in children))), ""))
+                continue
+            if function.kernel not in C_FORMS:
+                raise ValueError(f"no C form for primitive {token!r} (kernel expression {function.kernel!r})")
+            operands = [c_literal(value) if value is not None else name for value, name in children]
+            name = f"t{len(lines)}"
+            form = C_FORMS[function.kernel].format(a=operands[0], b=operands[1] if len(operands) > 1 else "")
+            lines.append(f"double {name} = {form};")
+            if function.kernel == "a * b":
+                lines.append(f"ROUNDED({name});")
+            stack.append((None, name))
+        else:
+            position = sensor_positions[token]
+            if position >= state_size:
+                raise ValueError(f"sensor {token!r} is a mean field; dopri5_pair.c reads the state only")
+            stack.append((None, f"y[{position}]"))
+    ((value, name),) = stack
+    return [*lines, f"return {c_literal(value) if value is not None else name};"]
+
+
+def law_header(problem: Problem, laws: Sequence[ControlLaw]) -> str:
+    """The C header for dopri5_pair.c's LAW_HEADER hook: ``law_value`` as a switch over ``laws``."""
+    positions = sensor_readout(problem.primitives.sensors, problem.network).positions
+    state_size = 2 * problem.network.size
+    lines = [_HEADER_PREAMBLE, f"enum {{ LAW_COUNT = {len(laws)} }};",
+             "static inline double law_value(int law, const double *y) {", "    switch (law) {"]
+    for index, law in enumerate(laws):
+        lines.append(f"    case {index}: {{")
+        lines += [f"        {statement}" for statement in law_body(law, positions, state_size)]
+        lines.append("    }")
+    lines += ["    default:", "        return NAN;", "    }", "}", ""]
+    return "\n".join(lines)
+
+
+def agreement(kernel, c: CResult) -> tuple[bool, bool, float]:
+    """(steps and calls equal, omega within OMEGA_TOLERANCE, largest omega difference)."""
+    counts = kernel.steps == c.steps and kernel.rhs_calls == c.rhs_calls
+    differences = [0.0 if (math.isnan(k) and math.isnan(v)) else abs(k - v) for k, v in zip(kernel.omega, c.omega)]
+    worst = max(differences)
+    return counts, worst <= OMEGA_TOLERANCE, worst  # NaN against a number fails the comparison
+
+
+# --- kernel timing ---------------------------------------------------------------------------
+
+def kernel_seconds(evaluator: FastEvaluator, law: ControlLaw) -> tuple[float, object]:
+    started = time.perf_counter()
+    result = evaluator.evaluate(law)
+    return time.perf_counter() - started, result
+
+
+def batch_seconds(evaluator: FastEvaluator, laws: Sequence[ControlLaw]) -> tuple[float, list]:
+    started = time.perf_counter()
+    results = evaluator.evaluate_many(laws)
+    return time.perf_counter() - started, results
+
+
+# --- first calls ----------------------------------------------------------------------------
+
+_GENERAL_FIRST_CALL = "from workers.fast import warm_up; print(warm_up())"
+# The pair version on the sync preset with a short window: seconds from before the first
+# kernel call (FastEvaluator without quenching flags does not call the kernel).
+_PAIR_FIRST_CALL = """\
+import dataclasses, sys, time
+from crystalbox import load_config, parse_infix
+from workers.fast import FastEvaluator
+problem = load_config(sys.argv[1]).problem
+short = dataclasses.replace(problem, simulation=dataclasses.replace(problem.simulation, t_end=50.0, n_samples=200))
+law = parse_infix(sys.argv[2], short.primitives)
+evaluator = FastEvaluator(short, flag_quenching=False)
+started = time.perf_counter()
+evaluator.evaluate(law)
+print(time.perf_counter() - started)
+"""
+
+
+def first_call_seconds(code: str, cache_dir: str, *arguments: str) -> float:
+    """Seconds of the kernel's first call in a fresh process using numba cache ``cache_dir``."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    out = subprocess.run([sys.executable, "-c", code, *arguments], env=env, capture_output=True, text=True,
+                         check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+# --- scipy baselines --------------------------------------------------------------------------
 
 def _python_rhs(problem, law):
     """The reference right-hand side, returning NaN (and remembering it) where it would stop."""
@@ -94,65 +325,178 @@ def time_rk45(problem, law) -> tuple[float, int]:
     return time.perf_counter() - started, int(result.nfev)
 
 
-def time_kernel(evaluator, law, repeat: int) -> tuple[float, int]:
-    times = []
-    for _ in range(repeat):
+# --- the parts ------------------------------------------------------------------------------
+
+def benchmark_laws(binary: str | None, repeat: int, summary: list[str]) -> None:
+    """Part 1: the two benchmark laws, pair and general kernel versions against C."""
+    print(f"== benchmark laws: median of {repeat} rounds (kernel and C alternate) ==")
+    for number, (preset, formula, c_index, target) in enumerate(BENCHMARK_LAWS, start=1):
+        problem = load_config(preset).problem
+        law = parse_infix(formula, problem.primitives)
+        pair = FastEvaluator(problem, flag_quenching=False)
+        general = FastEvaluator(problem, flag_quenching=False, pair_version=False)
+        stdin = c_input(problem, pair, c_index, 1) if binary else ""
+        kernel_seconds(pair, law)  # first use of each version compiles or loads it
+        kernel_seconds(general, law)
+        pair_times, general_times, c_times = [], [], []
+        pair_result = general_result = c_result = None
+        for _ in range(repeat):
+            seconds, pair_result = kernel_seconds(pair, law)
+            pair_times.append(seconds)
+            seconds, general_result = kernel_seconds(general, law)
+            general_times.append(seconds)
+            if binary:
+                (c_result,) = run_c(binary, stdin)
+                c_times.append(c_result.seconds)
+        pair_ms = statistics.median(pair_times) * 1e3
+        general_ms = statistics.median(general_times) * 1e3
+        print(f"law {number}: {formula} on {preset}")
+        print(f"  kernel (pair)    {pair_ms:8.2f} ms  steps {pair_result.steps}  rhs_calls {pair_result.rhs_calls}"
+              f"  omega {pair_result.omega[0]:.15f} {pair_result.omega[1]:.15f}")
+        print(f"  kernel (general) {general_ms:8.2f} ms  steps {general_result.steps}"
+              f"  rhs_calls {general_result.rhs_calls}")
+        if (general_result.steps, general_result.rhs_calls) != (pair_result.steps, pair_result.rhs_calls):
+            print("  MISMATCH: the general kernel version counts differently from the pair version")
+        if not binary:
+            summary.append(f"law {number} ({formula}): kernel pair {pair_ms:.2f} ms, general {general_ms:.2f} ms;"
+                           " no C build")
+            continue
+        c_ms = statistics.median(c_times) * 1e3
+        counts, omega_ok, worst = agreement(pair_result, c_result)
+        print(f"  C                {c_ms:8.2f} ms  steps {c_result.steps}  rhs_calls {c_result.rhs_calls}"
+              f"  omega {c_result.omega[0]:.15f} {c_result.omega[1]:.15f}  (status {c_result.status})")
+        if not counts:
+            print(f"  MISMATCH: C takes {c_result.steps} steps / {c_result.rhs_calls} rhs calls, the kernel"
+                  f" {pair_result.steps} / {pair_result.rhs_calls}")
+        if not omega_ok:
+            print(f"  MISMATCH: omega differs by {worst:.3g} (> {OMEGA_TOLERANCE:g})")
+        check = "counts equal, omega within 1e-12" if counts and omega_ok else "MISMATCH"
+        pair_ratio, general_ratio = pair_ms / c_ms, general_ms / c_ms
+        fastest_ratio = min(pair_times) / min(c_times)  # the least disturbed runs, on a shared machine
+        print(f"  kernel/C: pair {pair_ratio:.2f} (target <= {target}), general {general_ratio:.2f};"
+              f" fastest runs: pair {fastest_ratio:.2f}; {check}")
+        summary.append(f"law {number} ({formula}): kernel/C pair {pair_ratio:.2f} (target <= {target}, "
+                       f"{'met' if pair_ratio <= target else 'NOT met'}), general {general_ratio:.2f}, "
+                       f"fastest runs {fastest_ratio:.2f}; C {c_ms:.2f} ms; {check}")
+
+
+def batch(directory: str | None, size: int, seed: int, repeat: int, summary: list[str]) -> None:
+    """Part 2: a batch of laws in one evaluate_many call against the C build of the same laws."""
+    problem = load_config(BATCH_PRESET).problem
+    table = table_laws(problem.primitives)[:size]
+    laws = table + random_laws(problem.primitives, size - len(table), seed=seed)
+    print(f"\n== batch: {len(laws)} laws on {BATCH_PRESET} ({len(table)} table, {len(laws) - len(table)} random,"
+          f" seed {seed}); median of {repeat} rounds ==")
+    evaluator = FastEvaluator(problem, flag_quenching=False)
+    binary = None
+    if directory is not None:
+        header = os.path.join(directory, "laws.h")
+        Path(header).write_text(law_header(problem, laws), encoding="utf-8")
         started = time.perf_counter()
-        result = evaluator.evaluate(law)
-        times.append(time.perf_counter() - started)
-    return statistics.median(times), result.rhs_calls
+        binary = build_c(directory, header)
+        print(f"C build of {len(laws)} generated laws: {time.perf_counter() - started:.1f} s")
+        stdin = c_input(problem, evaluator, -1, 1)
+    batch_seconds(evaluator, laws[:1])
+    kernel_times, c_totals = [], []
+    kernel_results = c_results = None
+    for _ in range(repeat):
+        seconds, kernel_results = batch_seconds(evaluator, laws)
+        kernel_times.append(seconds)
+        if binary:
+            c_results = run_c(binary, stdin)
+            c_totals.append(sum(r.seconds for r in c_results))
+    kernel_ms = statistics.median(kernel_times) * 1e3 / len(laws)
+    print(f"kernel evaluate_many: {kernel_ms:.2f} ms/candidate ({statistics.median(kernel_times):.2f} s per batch)")
+    if not binary:
+        summary.append(f"batch of {len(laws)}: kernel {kernel_ms:.2f} ms/candidate; no C build")
+        return
+    c_ms = statistics.median(c_totals) * 1e3 / len(laws)
+    matched_counts = matched_omega = 0
+    for index, (law, kernel, c) in enumerate(zip(laws, kernel_results, c_results, strict=True)):
+        counts, omega_ok, worst = agreement(kernel, c)
+        matched_counts += counts
+        matched_omega += omega_ok
+        if not (counts and omega_ok):
+            print(f"  MISMATCH law {index} {law}: kernel steps {kernel.steps} calls {kernel.rhs_calls}"
+                  f" omega {kernel.omega}; C status {c.status} steps {c.steps} calls {c.rhs_calls} omega {c.omega}"
+                  f" (omega difference {worst:.3g})")
+    ratio = kernel_ms / c_ms
+    fastest_ratio = min(kernel_times) / min(c_totals)
+    print(f"C: {c_ms:.2f} ms/candidate; steps and rhs calls equal for {matched_counts}/{len(laws)} laws,"
+          f" omega within 1e-12 for {matched_omega}/{len(laws)}")
+    print(f"kernel batch / C: {ratio:.2f} (target <= {BATCH_TARGET}); fastest rounds: {fastest_ratio:.2f}")
+    summary.append(f"batch of {len(laws)}: kernel/C {ratio:.2f} (target <= {BATCH_TARGET}, "
+                   f"{'met' if ratio <= BATCH_TARGET else 'NOT met'}), fastest rounds {fastest_ratio:.2f};"
+                   f" kernel {kernel_ms:.2f}, C {c_ms:.2f} ms/candidate; counts equal {matched_counts}/{len(laws)},"
+                   f" omega {matched_omega}/{len(laws)}")
 
 
-def first_call_seconds(cache_dir: str) -> float:
-    code = "from workers.fast import warm_up; print(warm_up())"
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    return float(out.stdout.strip().splitlines()[-1])
+def first_calls(summary: list[str]) -> None:
+    """Part 3: first-call seconds, empty and warm numba cache, each in a fresh process, both versions."""
+    print("\n== first kernel call in a fresh process ==")
+    preset, formula, _, _ = BENCHMARK_LAWS[0]
+    for name, code, arguments in (("general (warm_up)", _GENERAL_FIRST_CALL, ()),
+                                  (f"pair ({formula}, {preset}, short window)", _PAIR_FIRST_CALL, (preset, formula))):
+        with tempfile.TemporaryDirectory() as cache_dir:
+            empty = first_call_seconds(code, cache_dir, *arguments)
+            warm = first_call_seconds(code, cache_dir, *arguments)
+        met = empty <= EMPTY_CACHE_TARGET_S and warm <= WARM_CACHE_TARGET_S
+        print(f"{name}: {empty:.2f} s empty cache (target <= {EMPTY_CACHE_TARGET_S:g}),"
+              f" {warm:.2f} s warm cache (target <= {WARM_CACHE_TARGET_S:g})")
+        summary.append(f"first call {name.split()[0]}: {empty:.2f} s empty, {warm:.2f} s warm "
+                       f"({'met' if met else 'NOT met'})")
+
+
+def baselines(count: int, summary: list[str]) -> None:
+    """Part 4: scipy's dopri5 and RK45 with a Python right-hand side on the first table laws."""
+    problem = load_config(BATCH_PRESET).problem
+    evaluator = FastEvaluator(problem, flag_quenching=False)
+    laws = table_laws(problem.primitives)[:count]
+    print(f"\n== scipy baselines on {BATCH_PRESET}, {len(laws)} table laws ==")
+    print(f"{'law':36s} {'kernel ms':>10s} {'calls':>8s} {'dopri5 ms':>10s} {'calls':>8s} {'rk45 ms':>10s} {'calls':>8s}")
+    rows = []
+    for law in laws:
+        kernel_s, result = kernel_seconds(evaluator, law)
+        dopri_s, dopri_calls = time_ode_dopri5(problem, law)
+        rk45_s, rk45_calls = time_rk45(problem, law)
+        rows.append((kernel_s, dopri_s, rk45_s))
+        print(f"{str(law)[:36]:36s} {kernel_s * 1e3:10.2f} {result.rhs_calls:8d} {dopri_s * 1e3:10.1f}"
+              f" {dopri_calls:8d} {rk45_s * 1e3:10.1f} {rk45_calls:8d}", flush=True)
+    dopri_ratio = statistics.median(r[1] / r[0] for r in rows)
+    rk45_ratio = statistics.median(r[2] / r[0] for r in rows)
+    print(f"median per-law ratio to the kernel: ode('dopri5') {dopri_ratio:.0f}x, solve_ivp(RK45) {rk45_ratio:.0f}x")
+    summary.append(f"scipy / kernel ({len(laws)} laws): ode('dopri5') {dopri_ratio:.0f}x, RK45 {rk45_ratio:.0f}x")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--preset", default="examples/sync.toml")
-    parser.add_argument("--random", type=int, default=20, help="random trees besides the table laws")
-    parser.add_argument("--seed", type=int, default=3464542173339676227)
-    parser.add_argument("--repeat", type=int, default=3, help="kernel runs per candidate (median)")
-    parser.add_argument("--skip-baselines", action="store_true", help="time the kernel only")
+    parser.add_argument("--repeat", type=int, default=11, help="rounds per benchmark law and per batch (median)")
+    parser.add_argument("--batch", type=int, default=64, help="laws in the batch: the table laws, then random ones")
+    parser.add_argument("--seed", type=int, default=3464542173339676227, help="seed of the random laws")
+    parser.add_argument("--baselines", type=int, default=0, metavar="K",
+                        help="time scipy on the first K table laws (slow: seconds per law; default 0, off)")
+    parser.add_argument("--skip-first-call", action="store_true", help="skip the fresh-process first-call timings")
     args = parser.parse_args()
 
-    with tempfile.TemporaryDirectory() as cache_dir:
-        compile_s = first_call_seconds(cache_dir)
-        load_s = first_call_seconds(cache_dir)
-    print(f"kernel first call: {compile_s:.2f} s compiling (empty cache), {load_s:.2f} s loading the cache")
-
-    problem = load_config(args.preset).problem
+    summary: list[str] = []
     warm_up()
-    evaluator = FastEvaluator(problem, flag_quenching=False)
-    laws = table_laws(problem.primitives) + random_laws(problem.primitives, args.random, seed=args.seed)
-    rows = []
-    print(f"{'law':42s} {'kernel ms':>10s} {'calls':>9s} {'dopri5 ms':>10s} {'calls':>9s} {'rk45 ms':>10s} {'calls':>9s}")
-    for law in laws:
-        kernel_s, kernel_calls = time_kernel(evaluator, law, args.repeat)
-        if args.skip_baselines:
-            dopri_s = dopri_calls = rk45_s = rk45_calls = float("nan")
+    with tempfile.TemporaryDirectory() as directory:
+        if shutil.which("cc") is None:
+            print("no C compiler (cc) on PATH: the C builds are skipped, the kernel is timed alone")
+            c_directory, binary = None, None
         else:
-            dopri_s, dopri_calls = time_ode_dopri5(problem, law)
-            rk45_s, rk45_calls = time_rk45(problem, law)
-        rows.append((kernel_s, dopri_s, rk45_s))
-        print(
-            f"{str(law)[:42]:42s} {kernel_s * 1e3:10.2f} {kernel_calls:9d} {dopri_s * 1e3:10.1f} {dopri_calls:9.0f}"
-            f" {rk45_s * 1e3:10.1f} {rk45_calls:9.0f}",
-            flush=True,
-        )
-    kernel_ms = statistics.median(r[0] for r in rows) * 1e3
-    print(f"\nmedian over {len(rows)} candidates ({args.preset}): kernel {kernel_ms:.2f} ms/candidate")
-    if not args.skip_baselines:
-        dopri_ms = statistics.median(r[1] for r in rows) * 1e3
-        rk45_ms = statistics.median(r[2] for r in rows) * 1e3
-        ratio_dopri = statistics.median(r[1] / r[0] for r in rows)
-        ratio_rk45 = statistics.median(r[2] / r[0] for r in rows)
-        print(f"  ode('dopri5'): {dopri_ms:.1f} ms/candidate; median per-candidate ratio {ratio_dopri:.0f}x")
-        print(f"  solve_ivp(RK45): {rk45_ms:.1f} ms/candidate; median per-candidate ratio {ratio_rk45:.0f}x")
-        print(f"  ratio of medians: {dopri_ms / kernel_ms:.0f}x (dopri5), {rk45_ms / kernel_ms:.0f}x (RK45)")
+            c_directory = directory
+            binary = build_c(directory)
+            print(f"C: cc {' '.join(C_FLAGS)} {C_SOURCE.name}")
+        benchmark_laws(binary, args.repeat, summary)
+        batch(c_directory, args.batch, args.seed, args.repeat, summary)
+    if not args.skip_first_call:
+        first_calls(summary)
+    if args.baselines > 0:
+        baselines(args.baselines, summary)
+    print("\n== summary (kernel/C ratios; targets in parentheses) ==")
+    for line in summary:
+        print(f"  {line}")
 
 
 if __name__ == "__main__":
