@@ -237,6 +237,16 @@ def _ulp_above(t):
 
 
 @njit(**_NO_RUNTIME, inline="always")
+def _below_smallest_step(h_abs, t):
+    """``h_abs < 10 ulp(t)``, scipy's smallest step at t >= 0, without computing ulp(t) when
+    h_abs is above the bound 10 (t 2^-52 + 2^-1074) >= 10 ulp(t): the exact value costs
+    a frexp and an ldexp, a tenth of a step's time, and is almost never needed."""
+    if h_abs >= 10.0 * (t * 2.220446049250313e-16 + 5e-324):
+        return False
+    return h_abs < 10 * _ulp_above(t)
+
+
+@njit(**_NO_RUNTIME, inline="always")
 def _rms(values, scale):
     total = 0.0
     for i in range(values.shape[0]):
@@ -354,12 +364,11 @@ def integrate(
     steps = 0
     next_sample = 1
     while True:
-        spacing = 10 * _ulp_above(t)  # scipy's smallest step at t
-        if h_abs < spacing:
-            h_abs = spacing
+        if _below_smallest_step(h_abs, t):
+            h_abs = 10 * _ulp_above(t)
         rejected = False
         while True:
-            if h_abs < spacing:
+            if _below_smallest_step(h_abs, t):
                 return STEP_COLLAPSE, steps, rhs_calls
             t_new = t + h_abs
             if t_new > t_end:
