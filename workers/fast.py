@@ -135,6 +135,7 @@ def network_arrays(network: OscillatorNetwork, sensors: Sequence[str], *, dense_
         col_idx = cols.astype(np.int64)
         values = remainder[rows, cols].copy()
         linear = np.zeros((0, 0))
+        linear.setflags(write=False)  # the same array type as the dense product's (one compilation)
     else:
         uniform = np.zeros(2)
         row_ptr = np.zeros(size + 1, dtype=np.int64)
@@ -372,8 +373,8 @@ def _check_scratch(n, sparse, longest: int, readings_count: int, work, stack, re
     _check_array(readings, "readings", np.float64, (None,))
     _require(readings.shape[0] >= max(readings_count, 1),
              f"kernel argument readings must hold {max(readings_count, 1)} values")
-    _require(pair is None or (isinstance(pair, (int, np.integer)) and not isinstance(pair, (bool, np.bool_))
-                              and pair == kernel.PAIR and n == kernel.PAIR and not sparse),
+    _require(pair is None or (type(pair) in (int, np.int64) and pair == kernel.PAIR and n == kernel.PAIR
+                              and not sparse),
              f"kernel argument pair must be None, or {kernel.PAIR} for {kernel.PAIR} oscillators coupled densely")
 
 

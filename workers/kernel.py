@@ -229,7 +229,8 @@ def _rhs(y, out, n, linear, alpha, alpha_beta, actuator, sparse, row_ptr, col_id
 
 @njit(**_NO_RUNTIME, inline="always")
 def _ulp_above(t):
-    """Distance from t to the next larger double, ``nextafter(t, inf) - t`` for t >= 0."""
+    """Distance from |t| to the next larger double, ``nextafter(|t|, inf) - |t|``, for normal t
+    (for subnormal t the ldexp underflows to 0: only its use below, a bound, matters there)."""
     if t == 0.0:
         return 5e-324
     _, exponent = math.frexp(abs(t))
@@ -238,10 +239,10 @@ def _ulp_above(t):
 
 @njit(**_NO_RUNTIME, inline="always")
 def _below_smallest_step(h_abs, t):
-    """``h_abs < 10 ulp(t)``, scipy's smallest step at t >= 0, without computing ulp(t) when
-    h_abs is above the bound 10 (t 2^-52 + 2^-1074) >= 10 ulp(t): the exact value costs
-    a frexp and an ldexp, a tenth of a step's time, and is almost never needed."""
-    if h_abs >= 10.0 * (t * 2.220446049250313e-16 + 5e-324):
+    """``h_abs < 10 ulp(t)``, scipy's smallest step at t, without computing ulp(t) when h_abs
+    is above the bound 10 (|t| 2^-52 + 2^-1074) >= 10 ulp(t): the exact value costs a frexp
+    and an ldexp, a tenth of a step's time, and is almost never needed."""
+    if h_abs >= 10.0 * (abs(t) * 2.220446049250313e-16 + 5e-324):
         return False
     return h_abs < 10 * _ulp_above(t)
 
@@ -272,8 +273,8 @@ _P70, _P71, _P72, _P73 = _P[6]
 
 
 # Rows of the scratch array ``work`` (WORK_ROWS × 2N) of :func:`integrate`.
-_K1, _K2, _K3, _K4, _K5, _K6, _K7, _Y, _Y_NEW, _STAGE, _ERROR, _SCALE = range(12)
-WORK_ROWS = 12
+_K1, _K2, _K3, _K4, _K5, _K6, _K7, _Y, _STAGE, _ERROR, _SCALE = range(11)
+WORK_ROWS = _SCALE + 1
 PAIR = 2
 """The network size with a version of its own (``pair`` argument of :func:`integrate`)."""
 
@@ -318,7 +319,7 @@ def integrate(
     k6 = work[_K6]
     k7 = work[_K7]
     y = work[_Y]
-    y_new = work[_Y_NEW]
+    y_new = work[_STAGE]  # the last stage's input is the new state
     stage = work[_STAGE]
     error = work[_ERROR]
     scale = work[_SCALE]
@@ -406,7 +407,6 @@ def integrate(
             if not ok:
                 return NON_FINITE, steps, rhs_calls
             for i in range(dim):
-                y_new[i] = stage[i]
                 error[i] = h * (_E1 * k1[i] + _E3 * k3[i] + _E4 * k4[i] + _E5 * k5[i] + _E6 * k6[i] + _E7 * k7[i])
                 scale[i] = atol + max(abs(y[i]), abs(y_new[i])) * rtol
             error_norm = _rms(error, scale)

@@ -264,7 +264,7 @@ def _run_held(args: argparse.Namespace, config: SearchConfig, settings: RunSetti
     # Compile the kernel once, here, before any child starts: on a cold numba cache every
     # worker (and the analysis service) would otherwise compile it at once, on shared cores,
     # and outlast the wait for workers; from a warm cache each loads it in a fraction of a second.
-    compiled = warm_up(config.problem)
+    compiled = warm_up(config.problem if settings.in_process else None)  # workers warm both versions
     if compiled > 2.0:
         say(f"evaluation kernel compiled in {compiled:.0f} s (cached for the workers and later runs)")
     service = None

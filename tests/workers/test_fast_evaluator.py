@@ -311,6 +311,8 @@ def test_the_pair_version_gives_the_general_versions_bits(sync_config):
     (-2, np.empty(0), "kernel argument readings must hold 1 values"),
     (-1, 3, "kernel argument pair must be None, or 2"),
     (-1, True, "kernel argument pair must be None, or 2"),
+    (-1, np.int32(2), "kernel argument pair must be None, or 2"),  # another integer type: another compilation
+    (12, True, "kernel argument pair must be None, or 2"),  # the sparse coupling form with the pair version
 ])
 def test_the_kernel_edge_refuses_scratch_space_too_small(sync_config, position, value, message):
     """The kernel writes its stages, stack and readings into the caller's arrays: their sizes are checked."""
@@ -322,6 +324,7 @@ def test_the_kernel_edge_refuses_scratch_space_too_small(sync_config, position, 
     states = np.empty((100, 4))
     arguments = [evaluator._y0, evaluator._t_samples, *evaluator._budget, *evaluator._network_arrays,
                  program.ops, program.args, program.constants, states, *evaluator._scratch(len(program.ops))]
+    assert arguments[12] is False  # the coupling form, "sparse"
     check_integrate(*arguments)  # as the evaluator passes them
     arguments[position] = value
     with pytest.raises(KernelInputError, match=message):
