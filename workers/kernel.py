@@ -295,9 +295,10 @@ def integrate(
     program), ``readings`` (one per mean-field sensor, at least 1). ``pair`` is None for
     any network, or ``PAIR`` for two oscillators with the dense coupling: then numba
     compiles a second version in which the sizes are constants (unrolled loops, vector
-    instructions), 20 % faster for the paper's problems; each version is compiled when
-    first used. Returns ``(status, steps, rhs_calls)``. Mirrors the reference's loop
-    order: step, sample, bound check, end check, step budget and pace, minimum step.
+    instructions; 10 % faster on -xdot0, docs/kernel-performance.md); each version is
+    compiled when first used. Returns ``(status, steps, rhs_calls)``. Mirrors the
+    reference's loop order: step, sample, bound check, end check, step budget and pace,
+    minimum step.
     """
     if pair is None:
         size = n
